@@ -1,0 +1,55 @@
+"""`dual-aeb` entry point.
+
+Each command lives beside the component it runs, in a module exposing
+`add_arguments(parser)` and `run(args) -> int`. Those modules import only light things at
+module level (torch is imported inside `run`), so building the parser stays cheap.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+# (command words, module, help)
+COMMANDS: tuple[tuple[tuple[str, ...], str, str], ...] = (
+    (("serve", "rule"), "services.rule_aeb.cli", "serve the rule-based AEB"),
+    (("serve", "mllm"), "services.mllm_aeb.cli", "serve the MLLM-powered AEB"),
+    (("serve", "gateway"), "gateway.cli", "serve the gateway"),
+    (("build-tiny-model",), "services.mllm_aeb.build_cli", "write the embedded tiny model"),
+    (("up",), "cli.up", "start rule, MLLM and gateway together"),
+    (("sim", "run"), "sim.cli", "run the closed-loop scenario suites"),
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="dual-aeb", description="Dual-AEB services and tools")
+    top = parser.add_subparsers(dest="command", required=True)
+    groups: dict[str, argparse._SubParsersAction] = {}
+    for words, module_name, help_text in COMMANDS:
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name and module_name.startswith(exc.name):
+                continue  # the component is not part of this installation
+            raise
+        if len(words) == 1:
+            sub = top.add_parser(words[0], help=help_text, description=module.__doc__)
+        else:
+            if words[0] not in groups:
+                groups[words[0]] = top.add_parser(words[0]).add_subparsers(
+                    dest="subcommand", required=True)
+            sub = groups[words[0]].add_parser(words[1], help=help_text, description=module.__doc__)
+        module.add_arguments(sub)
+        sub.set_defaults(handler=module.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.handler(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,65 @@
+"""Gateway messages (`POST /v1/decide`)."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+from pydantic import Field, ValidationInfo, field_validator
+
+from .common import Action, StrictModel
+from .limits import DEFAULT_LIMITS
+from .mllm import InferResponse
+from .rule import RuleDecision
+from .scene import Scene
+
+__all__ = ["DecideRequest", "DecideResponse", "DecideTimings", "FallbackReason", "Source"]
+
+
+class Source(StrEnum):
+    RULE = "rule"
+    MLLM = "mllm"
+    MLLM_CACHED = "mllm_cached"
+
+
+class FallbackReason(StrEnum):
+    MLLM_TIMEOUT = "mllm_timeout"
+    MLLM_ERROR = "mllm_error"
+    MLLM_UNAVAILABLE = "mllm_unavailable"
+    RULE_SERVICE_UNAVAILABLE = "rule_service_unavailable"
+
+
+class DecideRequest(StrictModel):
+    stream_id: str = Field(min_length=1, max_length=128)
+    timestamp: float = Field(ge=0, allow_inf_nan=False, description="[s] stream clock")
+    scene: Scene
+    frame: str | None = Field(None, min_length=1, description="base64 JPEG or PNG")
+    budget_ms: float | None = Field(None, gt=0, le=60_000, allow_inf_nan=False,
+                                    description="[ms] answer within this; default: gateway's")
+
+    @field_validator("frame")
+    @classmethod
+    def _frame_ok(cls, value: str | None, info: ValidationInfo) -> str | None:
+        limits = (info.context or {}).get("limits", DEFAULT_LIMITS)
+        if value is not None and len(value) > limits.max_frame_bytes:
+            raise ValueError(f"frame has {len(value)} base64 characters, at most "
+                             f"{limits.max_frame_bytes} allowed")
+        return value
+
+
+class DecideTimings(StrictModel):
+    rule: float | None = Field(description="[ms]")
+    mllm: float | None = Field(description="[ms]")
+    total: float = Field(description="[ms]")
+
+
+class DecideResponse(StrictModel):
+    action: Action
+    brake: bool
+    brake_signal: float = Field(ge=0, le=1)
+    source: Source
+    fallback_reason: FallbackReason | None
+    rule: RuleDecision
+    mllm: InferResponse | None
+    mllm_age_s: float | None
+    timings_ms: DecideTimings
+    reason: str | None = Field(None, description="why the final action is what it is")

@@ -1,0 +1,40 @@
+"""Caps on list sizes, configurable per service.
+
+A service passes its own `Limits` in the pydantic validation context
+(`Model.model_validate_json(body, context={"limits": limits})`); without one the defaults
+below apply. Caps bound the work one request can cause, so they are part of the contract's
+"nothing a client sends may crash the service".
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo
+
+__all__ = ["DEFAULT_LIMITS", "Limits", "check_cap"]
+
+
+class Limits(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    max_agents: int = Field(256, ge=0, description="agents per scene")
+    max_plan_points: int = Field(64, ge=1, description="plan waypoints")
+    max_prediction_points: int = Field(64, ge=1, description="points per agent prediction")
+    max_polygons: int = Field(64, ge=0, description="drivable-area polygons")
+    max_polygon_vertices: int = Field(1024, ge=3, description="vertices per polygon")
+    max_frames: int = Field(32, ge=1, description="frames per MLLM window")
+    max_frame_bytes: int = Field(2_000_000, ge=1, description="[bytes] one base64 frame")
+    max_text_chars: int = Field(4000, ge=1, description="AEB-Prompt and id lengths")
+
+
+DEFAULT_LIMITS = Limits()
+
+
+def check_cap(values: Any, info: ValidationInfo, cap_name: str) -> Any:
+    """Raise when `values` is longer than the context's (or the default) cap `cap_name`."""
+    limits = (info.context or {}).get("limits", DEFAULT_LIMITS)
+    cap = getattr(limits, cap_name)
+    if values is not None and len(values) > cap:
+        raise ValueError(f"at most {cap} items allowed ({cap_name}), got {len(values)}")
+    return values

@@ -1,0 +1,61 @@
+"""MLLM inference messages (`POST /v1/infer`)."""
+
+from __future__ import annotations
+
+from pydantic import Field, ValidationInfo, field_validator
+
+from .common import Action, Mode, StrictModel
+from .limits import DEFAULT_LIMITS
+
+__all__ = ["Answers", "InferRequest", "InferResponse", "InferTimings"]
+
+
+class InferRequest(StrictModel):
+    stream_id: str = Field(min_length=1, max_length=128)
+    frames: list[str] = Field(min_length=1, description="base64 JPEG or PNG, oldest first")
+    aeb_prompt: str = Field("", description="the rule decision in words")
+    mode: Mode = Mode.DECISION
+    deadline_ms: float | None = Field(None, gt=0, le=600_000, allow_inf_nan=False,
+                                      description="[ms] budget from receipt")
+
+    @field_validator("frames")
+    @classmethod
+    def _frames_ok(cls, value: list[str], info: ValidationInfo) -> list[str]:
+        limits = (info.context or {}).get("limits", DEFAULT_LIMITS)
+        if len(value) > limits.max_frames:
+            raise ValueError(f"at most {limits.max_frames} frames allowed, got {len(value)}")
+        for i, frame in enumerate(value):
+            if not frame:
+                raise ValueError(f"frame {i} is empty")
+            if len(frame) > limits.max_frame_bytes:
+                raise ValueError(f"frame {i} has {len(frame)} base64 characters, at most "
+                                 f"{limits.max_frame_bytes} allowed")
+        return value
+
+    @field_validator("aeb_prompt")
+    @classmethod
+    def _prompt_ok(cls, value: str, info: ValidationInfo) -> str:
+        limits = (info.context or {}).get("limits", DEFAULT_LIMITS)
+        if len(value) > limits.max_text_chars:
+            raise ValueError(f"at most {limits.max_text_chars} characters allowed")
+        return value
+
+
+class Answers(StrictModel):
+    scenario: str | None = None
+    objects: str | None = None
+    decision: str | None = None
+
+
+class InferTimings(StrictModel):
+    queue: float = Field(description="[ms] waiting for a batch")
+    compute: float = Field(description="[ms] the batch's model time")
+
+
+class InferResponse(StrictModel):
+    action: Action
+    brake_probability: float = Field(ge=0, le=1)
+    answers: Answers
+    model: str
+    batch_size: int = Field(ge=1)
+    timings_ms: InferTimings

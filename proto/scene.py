@@ -1,0 +1,155 @@
+"""The scene: what the AD stack sends the rule-based AEB (`POST /v1/assess`)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import Field, ValidationInfo, field_validator, model_validator
+
+from .common import Category, Finite, NonNegative, Positive, Size, StrictModel, Time
+from .limits import check_cap
+
+__all__ = [
+    "Agent",
+    "AgentAttributes",
+    "Ego",
+    "PlanPoint",
+    "PredictedPose",
+    "RuleParams",
+    "Scene",
+]
+
+Vertex = Annotated[list[Finite], Field(min_length=2, max_length=2, description="[m] (x, y)")]
+Ring = Annotated[list[Vertex], Field(min_length=3, description="exterior ring, >= 3 vertices")]
+Heading = Annotated[float, Field(ge=-100.0, le=100.0, allow_inf_nan=False,
+                                 description="[rad] counter-clockwise from +x")]
+Coordinate = Annotated[float, Field(ge=-1e5, le=1e5, allow_inf_nan=False, description="[m]")]
+Speed = Annotated[float, Field(ge=0, le=100, allow_inf_nan=False, description="[m/s]")]
+Accel = Annotated[float, Field(ge=-50, le=50, allow_inf_nan=False, description="[m/s^2]")]
+
+
+def _strictly_increasing(times: list[float], what: str) -> None:
+    for earlier, later in zip(times, times[1:], strict=False):
+        if later <= earlier:
+            raise ValueError(f"{what} times must be strictly increasing ({earlier} then {later})")
+
+
+class Ego(StrictModel):
+    x: Coordinate = 0.0
+    y: Coordinate = 0.0
+    heading: Heading = 0.0
+    speed: Speed
+    acceleration: Accel = 0.0
+    length: Size = 4.9
+    width: Size = 1.9
+    wheelbase: Size | None = Field(None, description="[m] default: 0.6 x length")
+
+    @model_validator(mode="after")
+    def _wheelbase_fits(self) -> Ego:
+        if self.wheelbase is not None and self.wheelbase >= self.length:
+            raise ValueError(f"wheelbase ({self.wheelbase} m) must be shorter than length "
+                             f"({self.length} m)")
+        return self
+
+
+class PredictedPose(StrictModel):
+    t: Time
+    x: Coordinate
+    y: Coordinate
+    heading: Heading
+
+
+class AgentAttributes(StrictModel):
+    color: str | None = Field(None, max_length=32, description="used in the AEB-Prompt")
+    label: str | None = Field(None, max_length=32,
+                              description="finer category for the AEB-Prompt, e.g. truck, child")
+
+
+class Agent(StrictModel):
+    id: str = Field(min_length=1, max_length=64)
+    category: Category
+    x: Coordinate
+    y: Coordinate
+    heading: Heading
+    speed: Speed = 0.0
+    acceleration: Accel = 0.0
+    yaw_rate: Annotated[float, Field(ge=-10, le=10, allow_inf_nan=False)] = Field(
+        0.0, description="[rad/s]")
+    length: Size
+    width: Size
+    attributes: AgentAttributes | None = None
+    prediction: list[PredictedPose] | None = Field(
+        None, min_length=1, description="future poses; without it the agent moves kinematically")
+
+    @field_validator("prediction")
+    @classmethod
+    def _prediction_ok(cls, value: list[PredictedPose] | None,
+                       info: ValidationInfo) -> list[PredictedPose] | None:
+        check_cap(value, info, "max_prediction_points")
+        if value is not None:
+            _strictly_increasing([p.t for p in value], "prediction")
+        return value
+
+
+class PlanPoint(StrictModel):
+    t: Time
+    x: Coordinate
+    y: Coordinate
+    heading: Heading | None = None
+
+
+class RuleParams(StrictModel):
+    """Per-request overrides of the rule service's configuration; unset means the default."""
+
+    dt: Annotated[float, Field(ge=0.01, le=1.0, allow_inf_nan=False)] | None = Field(
+        None, description="[s] rollout step")
+    horizon: Annotated[float, Field(gt=0, le=10.0, allow_inf_nan=False)] | None = Field(
+        None, description="[s] rollout horizon")
+    policy: Literal["paper", "graded"] | None = Field(
+        None, description="paper: Algorithm 1 (brake iff any trigger); graded: three actions")
+    ttc_threshold: Positive | None = Field(None, description="[s] t_threshold of Algorithm 1")
+    warning_ttc: Positive | None = Field(None, description="[s] looser TTC for early warning")
+    emergency_time: NonNegative | None = Field(
+        None, description="[s] graded: brake when the infraction is at most this far ahead")
+    brake_on_drivable_area_exit: bool | None = None
+
+    @model_validator(mode="after")
+    def _steps_bounded(self) -> RuleParams:
+        if self.dt is not None and self.horizon is not None and self.horizon / self.dt > 200:
+            raise ValueError("horizon / dt must be at most 200 steps")
+        return self
+
+
+class Scene(StrictModel):
+    ego: Ego
+    agents: list[Agent] = Field(default_factory=list)
+    plan: list[PlanPoint] = Field(min_length=1, description="the AD model's planned waypoints")
+    drivable_area: list[Ring] | None = Field(None, description="polygons (exterior rings)")
+    params: RuleParams | None = None
+
+    @field_validator("agents")
+    @classmethod
+    def _agents_ok(cls, value: list[Agent], info: ValidationInfo) -> list[Agent]:
+        check_cap(value, info, "max_agents")
+        ids = [a.id for a in value]
+        if len(set(ids)) != len(ids):
+            raise ValueError("agent ids must be unique")
+        return value
+
+    @field_validator("plan")
+    @classmethod
+    def _plan_ok(cls, value: list[PlanPoint], info: ValidationInfo) -> list[PlanPoint]:
+        check_cap(value, info, "max_plan_points")
+        _strictly_increasing([p.t for p in value], "plan")
+        return value
+
+    @field_validator("drivable_area")
+    @classmethod
+    def _area_ok(cls, value: list[list[list[float]]] | None,
+                 info: ValidationInfo) -> list[list[list[float]]] | None:
+        if value is None:
+            return value
+        check_cap(value, info, "max_polygons")
+        for ring in value:
+            check_cap(ring, info, "max_polygon_vertices")
+        return value
