@@ -1,0 +1,76 @@
+"""Settings of the MLLM-powered AEB service: one object, every knob an env var and a CLI flag.
+
+Environment variables carry the prefix `DUAL_AEB_MLLM_` (e.g. `DUAL_AEB_MLLM_MAX_BATCH_SIZE=4`);
+`dual-aeb serve mllm --max-batch-size 4` sets the same field (flags win over the environment).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from proto import Limits
+
+__all__ = ["MLLMSettings", "default_cache_dir"]
+
+
+def default_cache_dir() -> Path:
+    """Where the embedded tiny model is built on first use (`$XDG_CACHE_HOME/dual-aeb`)."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "dual-aeb" / "tiny-dual-aeb"
+
+
+class MLLMSettings(BaseSettings):
+    """Knobs of the MLLM service; defaults with units and reasons."""
+
+    model_config = SettingsConfigDict(env_prefix="DUAL_AEB_MLLM_", extra="forbid", frozen=True)
+
+    # shell
+    host: str = Field("127.0.0.1", description="bind address")
+    port: int = Field(8102, ge=0, le=65535, description="the contract's MLLM port")
+    max_body_bytes: int = Field(
+        34_000_000, ge=1,
+        description="[bytes] request body cap: 16 frames x 2 MB of base64 plus slack")
+
+    # model
+    model: Path | None = Field(
+        None, description="model directory (save_pretrained layout); default: the embedded "
+        "tiny model, built into cache_dir on first use")
+    cache_dir: Path = Field(default_factory=default_cache_dir,
+                            description="where the embedded tiny model is built")
+    device: str = Field("auto", description="auto (cuda if available, else cpu), cpu, cuda, cuda:1")
+    dtype: Literal["auto", "float32", "bfloat16", "float16"] = Field(
+        "auto", description="auto: bfloat16 on a GPU that supports it, float32 on CPU")
+
+    # generation
+    max_new_tokens: int = Field(
+        32, ge=1, le=1024,
+        description="[tokens] cap per answered round (greedy decoding); the paper's answers "
+        "are one or two sentences")
+
+    # batching
+    max_batch_size: int = Field(8, ge=1, le=256, description="requests per forward")
+    max_wait_ms: float = Field(
+        5.0, ge=0, le=10_000,
+        description="[ms] how long the oldest queued request may wait for company")
+    max_queue: int = Field(64, ge=1, description="queued requests before 503")
+    default_deadline_ms: float | None = Field(
+        None, gt=0, description="[ms] deadline for requests that name none; None: no deadline")
+    disconnect_poll_ms: float = Field(
+        50.0, gt=0, description="[ms] how often a waiting request checks its client is there")
+
+    # frames
+    max_frames: int = Field(16, ge=1, le=32, description="frames per window (MM-AU uses 10)")
+    max_frame_bytes: int = Field(2_000_000, ge=1, description="[bytes] base64 size of one frame")
+    max_frame_pixels: int = Field(
+        4096 * 4096, ge=1,
+        description="[pixels] width x height cap of a decoded frame (decompression bombs)")
+
+    @property
+    def limits(self) -> Limits:
+        """The wire caps handed to `proto` validation."""
+        return Limits(max_frames=self.max_frames, max_frame_bytes=self.max_frame_bytes)
