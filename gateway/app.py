@@ -1,0 +1,92 @@
+"""The gateway's thin FastAPI shell: `POST /v1/decide` -> `DecideService.decide`.
+
+    app = create_app(GatewaySettings(rule_url=..., mllm_url=...))
+    uvicorn.run(app, host="127.0.0.1", port=8100)
+
+The service (HTTP clients, decision log, breakers) is built in the app's lifespan and shut
+down in its `finally`; tests inject their own clients through `create_app`'s seams.
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, Request
+from fastapi.responses import Response
+
+from proto import DecideRequest, DecideResponse, Limits, Scene
+from services.common import ServiceError, install_common, parse_body
+
+from .clients import HttpMllmClient, HttpRuleClient, LocalRuleClient, MllmClient, RuleClient
+from .config import GatewaySettings
+from .decision_log import DecisionLog
+from .metrics import GatewayMetrics
+from .service import DecideService
+
+__all__ = ["build_service", "create_app"]
+
+WARM_UP_SCENE = Scene.model_validate({
+    "ego": {"speed": 10.0},
+    "agents": [{"id": "warm-up", "category": "vehicle", "x": 15.0, "y": 0.0, "heading": 0.0,
+                "length": 4.5, "width": 1.8}],
+    "plan": [{"t": 0.5 * i, "x": 5.0 * i, "y": 0.0} for i in range(1, 7)],
+})
+
+
+def build_service(settings: GatewaySettings, *, rule: RuleClient | None = None,
+                  local_rule: LocalRuleClient | None = None, mllm: MllmClient | None = None,
+                  metrics: GatewayMetrics | None = None,
+                  clock: Callable[[], float] = time.perf_counter) -> DecideService:
+    """A `DecideService` with HTTP clients for whatever is not given (call in a loop)."""
+    if rule is None:
+        rule = HttpRuleClient(settings.rule_url, max_connections=settings.rule_max_connections)
+    if mllm is None and settings.mllm_url:
+        mllm = HttpMllmClient(settings.mllm_url, max_connections=settings.mllm_max_inflight)
+    log = None
+    if settings.log_path is not None:
+        log = DecisionLog(settings.log_path, flush_ms=settings.log_flush_ms,
+                          max_bytes=settings.log_max_bytes, backups=settings.log_backups)
+    service = DecideService(settings, rule=rule, local_rule=local_rule or LocalRuleClient(),
+                            mllm=mllm, log=log, metrics=metrics, clock=clock)
+    service.warm_up(WARM_UP_SCENE)
+    return service
+
+
+def create_app(settings: GatewaySettings | None = None, *, rule: RuleClient | None = None,
+               local_rule: LocalRuleClient | None = None, mllm: MllmClient | None = None,
+               clock: Callable[[], float] = time.perf_counter) -> FastAPI:
+    settings = settings or GatewaySettings()
+    metrics = GatewayMetrics()
+    limits = Limits()
+    holder: dict[str, DecideService] = {}
+
+    @asynccontextmanager
+    async def lifespan(_: FastAPI) -> AsyncIterator[None]:
+        service = build_service(settings, rule=rule, local_rule=local_rule, mllm=mllm,
+                                metrics=metrics, clock=clock)
+        holder["service"] = service
+        try:
+            yield
+        finally:
+            holder.pop("service", None)
+            await service.aclose()
+
+    app = FastAPI(title="Dual-AEB gateway", version="0.1.0", lifespan=lifespan)
+    install_common(app, registry=metrics.registry, ready=lambda: "service" in holder)
+
+    @app.post("/v1/decide", response_model=DecideResponse)
+    async def decide(request: Request) -> Response:
+        received_at = clock()
+        body = await parse_body(request, DecideRequest, limits, settings.max_body_bytes)
+        request_id = request.headers.get("x-request-id", "")[:128] or uuid.uuid4().hex
+        service = holder.get("service")
+        if service is None:
+            raise ServiceError("the gateway is starting or stopping; retry", 503)
+        answer = await service.decide(body, request_id=request_id, received_at=received_at)
+        return Response(answer.model_dump_json(), media_type="application/json",
+                        headers={"x-request-id": request_id})
+
+    return app

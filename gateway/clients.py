@@ -1,0 +1,165 @@
+"""Clients of the rule and MLLM services, behind two small protocols.
+
+The decide core (`gateway.service`) sees only `RuleClient` and `MllmClient`; the HTTP ones
+below pool connections in one `httpx.AsyncClient` each, and `LocalRuleClient` runs the rule
+library in-process (the simulator's and the fallback's path). Exceptions:
+
+    UpstreamError                   any failed upstream call
+     +-- UpstreamTimeout            no answer within the timeout (or the service's 504)
+     +-- UpstreamUnavailable        connection refused / reset, 503: the service is not there
+     +-- UpstreamFailed             any other status, or a body that is not the contract's
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Protocol
+
+import httpx
+from pydantic import ValidationError
+
+from proto import InferRequest, InferResponse, RuleDecision, Scene
+
+__all__ = [
+    "HttpMllmClient",
+    "HttpRuleClient",
+    "LocalRuleClient",
+    "MllmClient",
+    "RuleClient",
+    "UpstreamError",
+    "UpstreamFailed",
+    "UpstreamTimeout",
+    "UpstreamUnavailable",
+]
+
+
+class UpstreamError(Exception):
+    """An upstream call failed; `kind` names how (timeout, unavailable, error)."""
+
+    kind = "error"
+
+
+class UpstreamTimeout(UpstreamError):
+    kind = "timeout"
+
+
+class UpstreamUnavailable(UpstreamError):
+    kind = "unavailable"
+
+
+class UpstreamFailed(UpstreamError):
+    kind = "error"
+
+
+class RuleClient(Protocol):
+    async def assess(self, scene: Scene, *, scene_json: bytes | None = None,
+                     timeout_s: float) -> RuleDecision:
+        """The rule decision for `scene` (`scene_json`: its JSON, if already serialised)."""
+        ...
+
+    async def aclose(self) -> None: ...
+
+
+class MllmClient(Protocol):
+    async def infer(self, request: InferRequest, *, timeout_s: float) -> InferResponse:
+        """The MLLM's verdict on a window of frames."""
+        ...
+
+    async def aclose(self) -> None: ...
+
+
+def _classify(exc: httpx.HTTPError, what: str) -> UpstreamError:
+    if isinstance(exc, httpx.TimeoutException):
+        return UpstreamTimeout(f"{what}: no answer in time ({type(exc).__name__})")
+    if isinstance(exc, httpx.TransportError):
+        return UpstreamUnavailable(f"{what}: {type(exc).__name__}: {exc}")
+    return UpstreamFailed(f"{what}: {type(exc).__name__}: {exc}")
+
+
+def _check_status(response: httpx.Response, what: str) -> None:
+    if response.status_code == 200:
+        return
+    detail = response.text[:200]
+    if response.status_code == 504:
+        raise UpstreamTimeout(f"{what}: 504 {detail}")
+    if response.status_code == 503:
+        raise UpstreamUnavailable(f"{what}: 503 {detail}")
+    raise UpstreamFailed(f"{what}: {response.status_code} {detail}")
+
+
+class HttpRuleClient:
+    """`POST {base_url}/v1/assess` over pooled keep-alive connections."""
+
+    def __init__(self, base_url: str, *, max_connections: int = 32,
+                 transport: httpx.AsyncBaseTransport | None = None) -> None:
+        self._url = base_url.rstrip("/") + "/v1/assess"
+        self._client = httpx.AsyncClient(
+            limits=httpx.Limits(max_connections=max_connections,
+                                max_keepalive_connections=max_connections),
+            transport=transport, headers={"content-type": "application/json"})
+
+    async def assess(self, scene: Scene, *, scene_json: bytes | None = None,
+                     timeout_s: float) -> RuleDecision:
+        body = scene_json if scene_json is not None else scene.model_dump_json().encode()
+        try:
+            response = await self._client.post(self._url, content=body, timeout=timeout_s)
+        except httpx.HTTPError as exc:
+            raise _classify(exc, "rule service") from exc
+        _check_status(response, "rule service")
+        try:
+            return RuleDecision.model_validate_json(response.content)
+        except ValidationError as exc:
+            raise UpstreamFailed(f"rule service: answer is not a RuleDecision: {exc}") from exc
+
+    async def aclose(self) -> None:
+        await self._client.aclose()
+
+
+class HttpMllmClient:
+    """`POST {base_url}/v1/infer`; at most `max_connections` calls at once."""
+
+    def __init__(self, base_url: str, *, max_connections: int = 8,
+                 transport: httpx.AsyncBaseTransport | None = None) -> None:
+        self._url = base_url.rstrip("/") + "/v1/infer"
+        self._client = httpx.AsyncClient(
+            limits=httpx.Limits(max_connections=max_connections,
+                                max_keepalive_connections=max_connections),
+            transport=transport, headers={"content-type": "application/json"})
+
+    async def infer(self, request: InferRequest, *, timeout_s: float) -> InferResponse:
+        try:
+            response = await self._client.post(self._url, content=request.model_dump_json(),
+                                               timeout=timeout_s)
+        except httpx.HTTPError as exc:
+            raise _classify(exc, "MLLM service") from exc
+        _check_status(response, "MLLM service")
+        try:
+            return InferResponse.model_validate_json(response.content)
+        except ValidationError as exc:
+            raise UpstreamFailed(f"MLLM service: answer is not an InferResponse: {exc}") from exc
+
+    async def aclose(self) -> None:
+        await self._client.aclose()
+
+
+class LocalRuleClient:
+    """The rule library in-process (`services.rule_aeb.assess`, or any `assess` given)."""
+
+    def __init__(self, assess: Callable[[Scene], RuleDecision] | None = None) -> None:
+        if assess is None:
+            from services.rule_aeb import assess as library_assess
+            assess = library_assess
+        self._assess = assess
+
+    def assess_now(self, scene: Scene) -> RuleDecision:
+        """The decision, computed synchronously (a few hundred microseconds)."""
+        return self._assess(scene)
+
+    async def assess(self, scene: Scene, *, scene_json: bytes | None = None,
+                     timeout_s: float) -> RuleDecision:
+        return self._assess(scene)
+
+    async def aclose(self) -> None:
+        return None
+
+

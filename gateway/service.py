@@ -1,0 +1,321 @@
+"""The decide orchestration: rule decision, MLLM policy, budget, arbitration, log, metrics.
+
+    service = DecideService(settings, rule=..., local_rule=LocalRuleClient(), mllm=...)
+    response = await service.decide(request)          # proto.DecideRequest -> DecideResponse
+    await service.aclose()
+
+One request, against its deadline `received_at + budget_ms - margin_ms`:
+
+1. The rule decision from the rule service, with a timeout of at most `rule_timeout_ms` and
+   never past the deadline less `local_rule_reserve_ms`; if the service fails, is late or its
+   breaker is open, the rule library decides in-process (`rule_service_unavailable`).
+2. The stream's state takes the frame. The MLLM is wanted when the rule decision is not
+   normal, or when `mllm_interval_s` (stream clock) has passed since the stream's last call,
+   and only once the stream has a frame. If the stream's one call is in flight, the request
+   waits for that one; else a call goes out unless the breaker is open or
+   `mllm_max_inflight` calls are out (`mllm_unavailable`, no wait, no queue).
+3. The request waits for the call until its deadline. An answer in time decides (source
+   mllm); otherwise the answer leaves with `mllm_timeout` / `mllm_error` / ..., the call goes
+   on to its own `mllm_deadline_ms`, and its verdict is kept for the stream's later requests
+   while fresh (source mllm_cached).
+4. `gateway.arbitration.arbitrate`, then the decision is logged and counted, then answered.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from proto import (
+    Action,
+    DecideRequest,
+    DecideResponse,
+    DecideTimings,
+    FallbackReason,
+    InferRequest,
+    RuleDecision,
+    Scene,
+)
+
+from .arbitration import Verdict, arbitrate
+from .breaker import CircuitBreaker
+from .clients import LocalRuleClient, MllmClient, RuleClient, UpstreamError
+from .config import GatewaySettings
+from .decision_log import DecisionLog
+from .metrics import GatewayMetrics
+from .streams import CachedVerdict, StreamState, StreamTable
+
+__all__ = ["DecideService", "MllmOutcome"]
+
+_FALLBACK = {"timeout": FallbackReason.MLLM_TIMEOUT, "error": FallbackReason.MLLM_ERROR,
+             "unavailable": FallbackReason.MLLM_UNAVAILABLE}
+MLLM_CLIENT_SLACK_S = 0.25  # [s] past the MLLM's own deadline (it answers 504) we give up
+
+
+@dataclass(frozen=True, slots=True)
+class MllmOutcome:
+    """How one MLLM call ended (the background task's result; it never raises)."""
+
+    kind: str  # ok, timeout, error, unavailable
+    verdict: CachedVerdict | None
+    episode: int
+    detail: str = ""
+
+
+@dataclass(slots=True)
+class _MllmPath:
+    verdict: Verdict | None = None
+    fallback: FallbackReason | None = None
+    call: str = "not_due"  # what this request did: not_due, no_frame, off, sent, joined, ...
+    waited_ms: float | None = None
+
+
+class DecideService:
+    """The gateway's core; owns the streams, breakers and background MLLM calls."""
+
+    def __init__(self, settings: GatewaySettings, *, rule: RuleClient,
+                 local_rule: LocalRuleClient, mllm: MllmClient | None,
+                 log: DecisionLog | None = None, metrics: GatewayMetrics | None = None,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
+        self.settings = settings
+        self.metrics = metrics or GatewayMetrics()
+        self._rule = rule
+        self._local = local_rule
+        self._mllm = mllm
+        self._log = log
+        self._clock = clock
+        self._arbitration = settings.arbitration
+        self.streams = StreamTable(max_streams=settings.max_streams,
+                                   idle_s=settings.stream_idle_s,
+                                   window_frames=settings.window_frames,
+                                   spacing_s=settings.window_spacing_s, clock=clock)
+        self.rule_breaker = CircuitBreaker(failures=settings.breaker_failures,
+                                           reset_s=settings.breaker_reset_s, clock=clock)
+        self.mllm_breaker = CircuitBreaker(failures=settings.breaker_failures,
+                                           reset_s=settings.breaker_reset_s, clock=clock)
+        self._tasks: set[asyncio.Task[MllmOutcome]] = set()  # <= mllm_max_inflight
+
+    # -- the request path ------------------------------------------------------------------
+
+    async def decide(self, request: DecideRequest, *, request_id: str | None = None,
+                     received_at: float | None = None) -> DecideResponse:
+        """The decision for one request, within its budget (see the module docstring)."""
+        t0 = self._clock() if received_at is None else received_at
+        s = self.settings
+        budget_ms = request.budget_ms if request.budget_ms is not None else s.budget_ms
+        deadline = t0 + (budget_ms - s.margin_ms) / 1e3
+        scene_json = request.scene.model_dump_json().encode()
+
+        rule, rule_ms, rule_fallback = await self._rule_decision(request.scene, scene_json,
+                                                                 deadline)
+        state = self.streams.get(request.stream_id)
+        state.observe(request.timestamp, request.frame)
+        path = await self._mllm_path(state, request, rule, deadline)
+        final = arbitrate(rule, path.verdict, config=self._arbitration)
+
+        verdict = path.verdict if final.verdict_fresh else None
+        fallback = rule_fallback or path.fallback
+        total_ms = (self._clock() - t0) * 1e3
+        response = DecideResponse(
+            action=final.action, brake=final.brake, brake_signal=final.brake_signal,
+            source=final.source, fallback_reason=fallback, rule=rule,
+            mllm=verdict.response if verdict else None,
+            mllm_age_s=round(verdict.age_s, 6) if verdict else None,
+            timings_ms=DecideTimings(rule=round(rule_ms, 3),
+                                     mllm=None if path.waited_ms is None
+                                     else round(path.waited_ms, 3),
+                                     total=round(total_ms, 3)),
+            reason=final.reason)
+        if self._log is not None:
+            self._log.append(self._record(request, response, request_id, scene_json,
+                                          budget_ms, rule_fallback is not None, path))
+        self._count(response, budget_ms, t0)
+        return response
+
+    async def _rule_decision(self, scene: Scene, scene_json: bytes,
+                             deadline: float) -> tuple[RuleDecision, float, FallbackReason | None]:
+        s = self.settings
+        t = self._clock()
+        timeout = min(s.rule_timeout_ms, (deadline - t) * 1e3 - s.local_rule_reserve_ms) / 1e3
+        if timeout <= 0:
+            outcome = "no_time"
+        elif not self.rule_breaker.allow():
+            outcome = "breaker_open"
+        else:
+            try:
+                async with asyncio.timeout(timeout):
+                    decision = await self._rule.assess(scene, scene_json=scene_json,
+                                                       timeout_s=timeout)
+            except (UpstreamError, TimeoutError) as exc:
+                outcome = exc.kind if isinstance(exc, UpstreamError) else "timeout"
+                self.rule_breaker.record_failure()
+            else:
+                self.rule_breaker.record_success()
+                self.metrics.rule_calls.labels("ok").inc()
+                return decision, (self._clock() - t) * 1e3, None
+        self.metrics.rule_calls.labels(outcome).inc()
+        decision = self._local.assess_now(scene)
+        return decision, (self._clock() - t) * 1e3, FallbackReason.RULE_SERVICE_UNAVAILABLE
+
+    def _wanted(self, state: StreamState, timestamp: float, rule: RuleDecision) -> bool:
+        if rule.action != Action.NORMAL or state.last_call is None:
+            return True
+        return timestamp - state.last_call >= self.settings.mllm_interval_s
+
+    async def _mllm_path(self, state: StreamState, request: DecideRequest, rule: RuleDecision,
+                         deadline: float) -> _MllmPath:
+        path = _MllmPath()
+        task: asyncio.Task[MllmOutcome] | None = None
+        if self._mllm is None:
+            path.call = "off"
+        elif not self._wanted(state, request.timestamp, rule):
+            path.call = "not_due"
+        elif state.busy():
+            task, path.call = state.inflight, "joined"
+        elif (window := state.window()) is None:
+            path.call = "no_frame"
+        elif not self.mllm_breaker.allow():
+            path.call, path.fallback = "breaker_open", FallbackReason.MLLM_UNAVAILABLE
+            self.metrics.mllm_calls.labels("breaker_open").inc()
+        elif len(self._tasks) >= self.settings.mllm_max_inflight:
+            self.mllm_breaker.release()
+            path.call, path.fallback = "saturated", FallbackReason.MLLM_UNAVAILABLE
+            self.metrics.mllm_calls.labels("saturated").inc()
+        else:
+            task, path.call = self._launch(state, request, rule, *window), "sent"
+
+        if task is not None:
+            t = self._clock()
+            if deadline > t:
+                await asyncio.wait((task,), timeout=deadline - t)
+            path.waited_ms = (self._clock() - t) * 1e3
+            if not task.done():
+                path.fallback = FallbackReason.MLLM_TIMEOUT
+            else:
+                outcome = task.result()
+                if outcome.kind == "ok" and outcome.episode == state.episode:
+                    fresh = outcome.verdict
+                    assert fresh is not None
+                    path.verdict = Verdict(fresh.response, request.timestamp - fresh.window_end,
+                                           cached=False, judged_action=fresh.judged_action)
+                    return path
+                if outcome.kind != "ok":
+                    path.fallback = _FALLBACK[outcome.kind]
+        cached = state.verdict
+        if cached is not None:
+            path.verdict = Verdict(cached.response, request.timestamp - cached.window_end,
+                                   cached=True, judged_action=cached.judged_action)
+        return path
+
+    # -- the background MLLM call ----------------------------------------------------------
+
+    def _launch(self, state: StreamState, request: DecideRequest, rule: RuleDecision,
+                frames: list[str], window_end: float) -> asyncio.Task[MllmOutcome]:
+        state.last_call = request.timestamp
+        infer = InferRequest(stream_id=request.stream_id, frames=frames,
+                             aeb_prompt=rule.aeb_prompt, mode=self.settings.mllm_mode,
+                             deadline_ms=self.settings.mllm_deadline_ms)
+        task = asyncio.create_task(self._call_mllm(state, infer, window_end,
+                                                   Action(rule.action), state.episode))
+        state.inflight = task
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+        self.metrics.mllm_inflight.set(len(self._tasks))
+        return task
+
+    async def _call_mllm(self, state: StreamState, infer: InferRequest, window_end: float,
+                         judged: Action, episode: int) -> MllmOutcome:
+        assert self._mllm is not None
+        limit_s = infer.deadline_ms / 1e3 + MLLM_CLIENT_SLACK_S if infer.deadline_ms else 60.0
+        try:
+            async with asyncio.timeout(limit_s):
+                response = await self._mllm.infer(infer, timeout_s=limit_s)
+        except asyncio.CancelledError:
+            self.mllm_breaker.release()
+            raise
+        except (UpstreamError, TimeoutError) as exc:
+            kind = exc.kind if isinstance(exc, UpstreamError) else "timeout"
+            self.mllm_breaker.record_failure()
+            self.metrics.mllm_calls.labels(kind).inc()
+            return MllmOutcome(kind, None, episode, str(exc))
+        except Exception as exc:  # a bug in a client must not kill the loop's task set
+            self.mllm_breaker.record_failure()
+            self.metrics.mllm_calls.labels("error").inc()
+            return MllmOutcome("error", None, episode, f"{type(exc).__name__}: {exc}")
+        finally:
+            self.metrics.mllm_inflight.set(max(0, len(self._tasks) - 1))
+        self.mllm_breaker.record_success()
+        self.metrics.mllm_calls.labels("ok").inc()
+        verdict = CachedVerdict(response, window_end, judged)
+        if state.episode == episode:
+            state.verdict = verdict
+        return MllmOutcome("ok", verdict, episode)
+
+    # -- bookkeeping -----------------------------------------------------------------------
+
+    def _record(self, request: DecideRequest, response: DecideResponse, request_id: str | None,
+                scene_json: bytes, budget_ms: float, rule_local: bool,
+                path: _MllmPath) -> dict[str, Any]:
+        digest = hashlib.sha256(scene_json)
+        if request.frame is not None:
+            digest.update(b"\0")
+            digest.update(request.frame.encode("ascii", "replace"))
+        rule, mllm = response.rule, response.mllm
+        return {
+            "request_id": request_id or uuid.uuid4().hex,
+            "time": time.time(),
+            "stream_id": request.stream_id,
+            "timestamp": request.timestamp,
+            "budget_ms": budget_ms,
+            "input_sha256": digest.hexdigest(),
+            "rule": {"action": rule.action, "ttc": rule.time_to_collision,
+                     "agent": rule.critical_agent_id, "rule": rule.reason.rule,
+                     "in_process": rule_local},
+            "mllm": None if mllm is None else {
+                "action": mllm.action, "brake_probability": mllm.brake_probability,
+                "model": mllm.model, "age_s": response.mllm_age_s,
+                "cached": response.source == "mllm_cached"},
+            "mllm_call": path.call,
+            "action": response.action,
+            "brake": response.brake,
+            "brake_signal": response.brake_signal,
+            "source": response.source,
+            "fallback_reason": response.fallback_reason,
+            "reason": response.reason,
+            "total_ms": response.timings_ms.total,
+        }
+
+    def _count(self, response: DecideResponse, budget_ms: float, t0: float) -> None:
+        m = self.metrics
+        elapsed = self._clock() - t0
+        m.latency.observe(elapsed)
+        m.decisions.labels(response.action.value, response.source.value).inc()
+        if response.fallback_reason is not None:
+            m.fallbacks.labels(response.fallback_reason.value).inc()
+        if elapsed * 1e3 > budget_ms:
+            m.over_budget.inc()
+        m.breaker.labels("rule").set(int(self.rule_breaker.state))
+        m.breaker.labels("mllm").set(int(self.mllm_breaker.state))
+        m.streams.set(len(self.streams))
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    def warm_up(self, scene: Scene) -> None:
+        """Run the in-process rule once, so that its first fallback is not its slowest."""
+        self._local.assess_now(scene)
+
+    async def aclose(self) -> None:
+        for task in list(self._tasks):
+            task.cancel()
+        if self._tasks:
+            await asyncio.gather(*self._tasks, return_exceptions=True)
+        await self._rule.aclose()
+        if self._mllm is not None:
+            await self._mllm.aclose()
+        if self._log is not None:
+            self._log.close()

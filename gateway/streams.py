@@ -1,0 +1,123 @@
+"""Per-stream state, bounded: at most `max_streams` streams (least recently used evicted), a
+stream silent for `idle_s` (wall clock) forgotten, at most `window_frames` frames each.
+
+Frames are subsampled on arrival: a frame is kept when it is at least `spacing_s` (stream
+clock) after the last kept one, and the newest frame is always held aside, so that the
+MLLM window (`StreamState.window()`) is the last `window_frames - 1` kept frames plus the
+newest, oldest first, about `window_span_s` wide. A stream whose timestamp goes backwards is
+a new episode: its frames, verdict and call times are dropped.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections import OrderedDict, deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from proto import Action, InferResponse
+
+__all__ = ["CachedVerdict", "StreamState", "StreamTable"]
+
+SPACING_TOLERANCE = 0.9  # keep a frame at >= 90 % of the spacing: absorbs timestamp jitter
+
+
+@dataclass(slots=True)
+class CachedVerdict:
+    response: InferResponse
+    window_end: float  # [s] stream time of the newest frame the MLLM saw
+    judged_action: Action  # the rule action in the prompt it answered
+
+
+@dataclass(eq=False, slots=True)
+class StreamState:
+    window_frames: int
+    spacing_s: float  # [s]
+    kept: deque[tuple[float, str]] = field(init=False)  # (timestamp [s], base64 frame)
+    newest: tuple[float, str] | None = None
+    last_timestamp: float | None = None  # [s] stream clock of the latest request
+    last_call: float | None = None  # [s] stream clock when the last MLLM call went out
+    verdict: CachedVerdict | None = None
+    inflight: asyncio.Task | None = None  # the one MLLM call this stream may have
+    episode: int = 0
+    seen_at: float = 0.0  # [s] wall clock (monotonic) of the latest request
+
+    def __post_init__(self) -> None:
+        self.kept = deque(maxlen=self.window_frames)
+
+    def observe(self, timestamp: float, frame: str | None) -> None:
+        """Take a request's timestamp and frame (restarting the episode if time went back)."""
+        if self.last_timestamp is not None and timestamp < self.last_timestamp:
+            self.kept.clear()
+            self.newest = None
+            self.last_call = None
+            self.verdict = None
+            self.episode += 1
+        self.last_timestamp = timestamp
+        if frame is None:
+            return
+        if self.window_frames == 1:
+            self.newest = (timestamp, frame)
+            return
+        if not self.kept or timestamp - self.kept[-1][0] >= self.spacing_s * SPACING_TOLERANCE:
+            self.kept.append((timestamp, frame))
+        self.newest = (timestamp, frame)
+
+    def window(self) -> tuple[list[str], float] | None:
+        """(frames oldest first, newest frame's timestamp), or None before any frame."""
+        if self.newest is None:
+            return None
+        if self.window_frames == 1:
+            return [self.newest[1]], self.newest[0]
+        items = list(self.kept)
+        if items[-1][0] != self.newest[0]:
+            items = items[-(self.window_frames - 1):] + [self.newest]
+        else:
+            items = items[-self.window_frames:]
+        return [f for _, f in items], self.newest[0]
+
+    def busy(self) -> bool:
+        return self.inflight is not None and not self.inflight.done()
+
+
+class StreamTable:
+    """stream_id -> StreamState, LRU-bounded with idle expiry; not thread-safe (one loop)."""
+
+    def __init__(self, *, max_streams: int, idle_s: float, window_frames: int,
+                 spacing_s: float, clock: Callable[[], float] = time.monotonic) -> None:
+        self._streams: OrderedDict[str, StreamState] = OrderedDict()
+        self._max = max_streams
+        self._idle_s = idle_s
+        self._window_frames = window_frames
+        self._spacing_s = spacing_s
+        self._clock = clock
+
+    def __len__(self) -> int:
+        return len(self._streams)
+
+    def __contains__(self, stream_id: object) -> bool:
+        return stream_id in self._streams
+
+    def get(self, stream_id: str) -> StreamState:
+        """The stream's state (created if new), marked as just used."""
+        now = self._clock()
+        self._expire(now)
+        state = self._streams.get(stream_id)
+        if state is None:
+            state = StreamState(self._window_frames, self._spacing_s)
+            self._streams[stream_id] = state
+            while len(self._streams) > self._max:
+                self._streams.popitem(last=False)
+        else:
+            self._streams.move_to_end(stream_id)
+        state.seen_at = now
+        return state
+
+    def _expire(self, now: float) -> None:
+        # ordered by last use, so the idle ones are at the front
+        while self._streams:
+            oldest = next(iter(self._streams.values()))
+            if now - oldest.seen_at <= self._idle_s:
+                break
+            self._streams.popitem(last=False)
