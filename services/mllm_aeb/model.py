@@ -189,6 +189,7 @@ class DualAEBModel(nn.Module):
                         "(its probabilities mean nothing until trained)", model_dir, HEAD_FILE)
         model = cls(llava, head, tokenizer, Preprocessing.from_dir(model_dir),
                     meta.get("name") or model_dir.name)
+        model.requires_grad_(False)  # an inference model; training code turns grads back on
         return model.to(dev).eval()
 
     def save_pretrained(self, out_dir: str | Path) -> Path:

@@ -27,6 +27,7 @@ from transformers import DynamicCache
 
 from proto import Action, Mode
 
+from .frames import Preprocessing
 from .model import DualAEBModel
 from .prompts import VIDEO, Piece, continuation, opening, parse_action, rounds
 
@@ -79,6 +80,10 @@ class ModelRunner:
     @property
     def name(self) -> str:
         return self.model.name
+
+    @property
+    def preprocessing(self) -> Preprocessing:
+        return self.model.preprocessing
 
     # ---- tokens ------------------------------------------------------------------------
 
