@@ -1,0 +1,172 @@
+"""Shared pieces of the gateway tests: scenes, decisions, fake clients, live processes."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+
+from gateway.clients import UpstreamTimeout, UpstreamUnavailable
+from proto import (
+    Action,
+    Answers,
+    InferRequest,
+    InferResponse,
+    InferTimings,
+    Reason,
+    RuleDecision,
+    Scene,
+)
+
+REPO = Path(__file__).resolve().parents[2]
+PLAN = [{"t": 0.5 * i, "x": 5.0 * i, "y": 0.0} for i in range(1, 7)]  # 10 m/s straight ahead
+
+
+def scene(ahead_m: float | None = None) -> Scene:
+    """The ego at 10 m/s; a stopped black car `ahead_m` metres ahead, or an empty road."""
+    agents = [] if ahead_m is None else [
+        {"id": "veh-7", "category": "vehicle", "x": ahead_m, "y": 0.0, "heading": 0.0,
+         "length": 4.5, "width": 1.8, "attributes": {"color": "black"}}]
+    return Scene.model_validate({"ego": {"speed": 10.0}, "agents": agents, "plan": PLAN})
+
+
+def decide_body(stream: str, timestamp: float, *, ahead_m: float | None = None,
+                frame: str | None = "ZnJhbWU=", budget_ms: float | None = 50.0) -> dict:
+    body: dict = {"stream_id": stream, "timestamp": timestamp,
+                  "scene": scene(ahead_m).model_dump(mode="json", exclude_none=True)}
+    if frame is not None:
+        body["frame"] = frame
+    if budget_ms is not None:
+        body["budget_ms"] = budget_ms
+    return body
+
+
+def rule_decision(action: str, ttc: float | None = None) -> RuleDecision:
+    fired = {"normal": "none", "early_warning": "warning_ttc", "emergency_braking": "collision"}
+    return RuleDecision(
+        action=Action(action), brake=action == "emergency_braking", time_to_collision=ttc,
+        trigger_times=[] if ttc is None else [ttc], critical_agent_id=None if ttc is None
+        else "veh-7", aeb_prompt=f"Initial decision: {action}.", compute_ms=0.1,
+        reason=Reason(rule=fired[action], infraction_time=ttc), policy="graded")
+
+
+def infer_response(action: str, p: float = 0.5) -> InferResponse:
+    return InferResponse(action=Action(action), brake_probability=p,
+                         answers=Answers(decision=action), model="fake", batch_size=1,
+                         timings_ms=InferTimings(queue=0.0, compute=1.0))
+
+
+class FakeRule:
+    """A RuleClient: a fixed decision, or a failure / delay."""
+
+    def __init__(self, decision: RuleDecision | None = None, *, fail: bool = False,
+                 delay_s: float = 0.0) -> None:
+        self.decision = decision or rule_decision("normal")
+        self.fail, self.delay_s, self.calls = fail, delay_s, 0
+
+    async def assess(self, scene: Scene, *, scene_json: bytes | None = None,
+                     timeout_s: float) -> RuleDecision:
+        self.calls += 1
+        if self.delay_s:
+            await asyncio.sleep(self.delay_s)
+        if self.fail:
+            raise UpstreamUnavailable("fake rule down")
+        return self.decision
+
+    async def aclose(self) -> None:
+        return None
+
+
+class FakeMllm:
+    """An MllmClient: answers `action` after `delay_s`, or fails; records the requests."""
+
+    def __init__(self, action: str = "normal", *, p: float = 0.2, delay_s: float = 0.0,
+                 fail: str | None = None) -> None:
+        self.action, self.p, self.delay_s, self.fail = action, p, delay_s, fail
+        self.requests: list[InferRequest] = []
+        self.concurrent = self.max_concurrent = 0
+
+    async def infer(self, request: InferRequest, *, timeout_s: float) -> InferResponse:
+        self.requests.append(request)
+        self.concurrent += 1
+        self.max_concurrent = max(self.max_concurrent, self.concurrent)
+        try:
+            if self.delay_s:
+                await asyncio.sleep(self.delay_s)
+            if self.fail == "unavailable":
+                raise UpstreamUnavailable("fake MLLM down")
+            if self.fail == "timeout":
+                raise UpstreamTimeout("fake MLLM late")
+            return infer_response(self.action, self.p)
+        finally:
+            self.concurrent -= 1
+
+    async def aclose(self) -> None:
+        return None
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def wait_ready(url: str, proc: subprocess.Popen | None = None, timeout_s: float = 30.0) -> None:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if proc is not None and proc.poll() is not None:
+            raise RuntimeError(f"{proc.args} exited with {proc.returncode}")
+        with contextlib.suppress(httpx.HTTPError):
+            if httpx.get(url + "/readyz", timeout=1.0).status_code == 200:
+                return
+        time.sleep(0.05)
+    raise TimeoutError(f"{url} not ready in {timeout_s} s")
+
+
+@contextlib.contextmanager
+def live(args: list[str], port: int, *, env: dict | None = None,
+         timeout_s: float = 30.0) -> Iterator[subprocess.Popen]:
+    """A server process (python -m ...) on 127.0.0.1:port, ready, stopped on exit."""
+    proc = subprocess.Popen([sys.executable, "-m", *args], cwd=REPO,
+                            env={**os.environ, "PYTHONPATH": str(REPO), **(env or {})},
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        wait_ready(f"http://127.0.0.1:{port}", proc, timeout_s)
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        if proc.stderr is not None:
+            proc.stderr.close()
+
+
+def rule_server_args(port: int) -> list[str]:
+    """The real rule service when it is installed, else the stand-in on the same library."""
+    if (REPO / "services" / "rule_aeb" / "cli.py").exists():
+        return ["cli.main", "serve", "rule", "--host", "127.0.0.1", "--port", str(port)]
+    return ["gateway.fakes", "rule", "--port", str(port)]
+
+
+def fake_mllm_args(port: int, behaviour: str = "healthy", *, delay_s: float = 0.0,
+                   action: str = "normal", p: float = 0.1) -> list[str]:
+    return ["gateway.fakes", "mllm", "--port", str(port), "--behaviour", behaviour,
+            "--delay-s", str(delay_s), "--action", action, "--brake-probability", str(p)]
+
+
+def gateway_args(port: int, rule_url: str, mllm_url: str, log: Path, *extra: str) -> list[str]:
+    return ["cli.main", "serve", "gateway", "--host", "127.0.0.1", "--port", str(port),
+            "--rule-url", rule_url, "--mllm-url", mllm_url, "--log-path", str(log), *extra]

@@ -1,0 +1,117 @@
+"""The arbitration table, case by case (gateway.arbitration is pure)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+from gw_helpers import REPO, infer_response, rule_decision
+
+from gateway.arbitration import ArbitrationConfig, Verdict, arbitrate, rule_signal
+from proto import Action, Source
+
+N, W, E = "normal", "early_warning", "emergency_braking"
+
+
+def verdict(action: str, p: float = 0.5, *, age: float = 0.1, cached: bool = False,
+            judged: str | None = None) -> Verdict:
+    return Verdict(infer_response(action, p), age, cached=cached,
+                   judged_action=None if judged is None else Action(judged))
+
+
+# (rule action, rule ttc, verdict action, final action, source)
+TABLE = [
+    (N, None, N, N, Source.MLLM),  # confirms
+    (W, 2.5, W, W, Source.MLLM),
+    (E, 1.5, E, E, Source.MLLM),
+    (N, None, W, W, Source.MLLM),  # escalates: the occluded pedestrian
+    (N, None, E, E, Source.MLLM),
+    (W, 2.5, E, E, Source.MLLM),
+    (E, 1.5, N, N, Source.MLLM),  # de-escalates: the face printed on a truck
+    (E, 1.5, W, W, Source.MLLM),
+    (W, 2.5, N, N, Source.MLLM),
+    (E, 0.8, N, E, Source.RULE),  # safety floor (contact 0.8 s <= 1.0 s)
+    (E, 0.8, W, E, Source.RULE),
+    (E, 0.8, E, E, Source.MLLM),  # floor, and the MLLM agrees
+    (E, 1.0, N, E, Source.RULE),  # the floor is inclusive
+]
+
+
+@pytest.mark.parametrize(("rule_action", "ttc", "mllm_action", "final", "source"), TABLE)
+def test_table(rule_action: str, ttc: float | None, mllm_action: str, final: str,
+               source: Source) -> None:
+    out = arbitrate(rule_decision(rule_action, ttc), verdict(mllm_action, 0.7))
+    assert out.action == final
+    assert out.source == source
+    assert out.brake is (final == E)
+    assert out.verdict_fresh
+    if source is Source.MLLM:
+        assert out.brake_signal == 0.7
+    else:
+        assert out.brake_signal == 1.0
+        assert "safety floor" in out.reason
+
+
+def test_no_verdict_and_stale_verdict_leave_the_rule() -> None:
+    for v in (None, verdict(N, age=3.01), verdict(N, age=-0.5)):
+        out = arbitrate(rule_decision(E, 1.5), v)
+        assert (out.action, out.source, out.brake, out.brake_signal) == (E, Source.RULE, True,
+                                                                           1.0)
+        assert not out.verdict_fresh
+    assert arbitrate(rule_decision(E, 1.5), verdict(N, age=3.0)).action == N  # inclusive
+
+
+def test_floor_zero_is_the_papers_pure_behaviour() -> None:
+    out = arbitrate(rule_decision(E, 0.3), verdict(N, 0.05),
+                    config=ArbitrationConfig(hard_brake_floor_s=0.0))
+    assert (out.action, out.source, out.brake_signal) == (N, Source.MLLM, 0.05)
+
+
+def test_floor_uses_the_infraction_time_without_a_ttc() -> None:
+    decision = rule_decision(E, None).model_copy(
+        update={"reason": rule_decision(E, 0.5).reason})
+    assert arbitrate(decision, verdict(N)).action == E
+
+
+def test_cached_verdict_says_so() -> None:
+    out = arbitrate(rule_decision(N), verdict(W, 0.4, cached=True, age=1.2))
+    assert (out.action, out.source) == (W, Source.MLLM_CACHED)
+    assert "cached" in out.reason
+
+
+def test_switches() -> None:
+    no_up = ArbitrationConfig(allow_escalation=False)
+    out = arbitrate(rule_decision(N), verdict(E, 0.9), config=no_up)
+    assert (out.action, out.source, out.brake_signal) == (N, Source.RULE, 0.0)
+    no_down = ArbitrationConfig(allow_deescalation=False)
+    out = arbitrate(rule_decision(E, 1.5), verdict(N, 0.1), config=no_down)
+    assert (out.action, out.source) == (E, Source.RULE)
+    assert arbitrate(rule_decision(N), verdict(E), config=no_down).action == E
+
+
+def test_a_verdict_may_not_lower_a_rule_action_worse_than_the_one_it_judged() -> None:
+    rule = rule_decision(E, 1.5)
+    out = arbitrate(rule, verdict(N, judged=W))
+    assert (out.action, out.source) == (E, Source.RULE)
+    assert arbitrate(rule, verdict(N, judged=E)).action == N
+    assert arbitrate(rule, verdict(W, judged=N)).action == E  # W < E, judged N < E
+    assert arbitrate(rule, verdict(N, judged=W),
+                     config=ArbitrationConfig(deescalate_unseen=True)).action == N
+    assert arbitrate(rule_decision(W, 2.5), verdict(E, judged=N)).action == E  # may escalate
+
+
+def test_rule_signal_mapping() -> None:
+    config = ArbitrationConfig()
+    assert [rule_signal(Action(a), config) for a in (N, W, E)] == [0.0, 0.4, 1.0]
+    out = arbitrate(rule_decision(W, 2.5), None)
+    assert (out.brake, out.brake_signal) == (False, 0.4)
+
+
+def test_arbitration_imports_without_web_or_torch() -> None:
+    code = ("import sys, gateway.arbitration, gateway.config; "
+            "bad = [m for m in ('httpx', 'fastapi', 'uvicorn', 'torch', 'transformers') "
+            "if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)")
+    done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 0, done.stdout + done.stderr

@@ -1,0 +1,184 @@
+"""The decide core in-process, with fake clients: policy, budget, cache, breaker, bounds."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Awaitable, Callable
+from pathlib import Path
+from typing import Any
+
+from gw_helpers import FakeMllm, FakeRule, rule_decision, scene
+
+from gateway.clients import LocalRuleClient
+from gateway.config import GatewaySettings
+from gateway.decision_log import DecisionLog, read_log
+from gateway.service import DecideService
+from proto import DecideRequest, FallbackReason, Source
+
+
+def service(*, rule: Any = None, mllm: Any = None, log: DecisionLog | None = None,
+            **settings: Any) -> DecideService:
+    return DecideService(GatewaySettings(log_path=None, **settings), rule=rule or FakeRule(),
+                         local_rule=LocalRuleClient(), mllm=mllm, log=log)
+
+
+def request(stream: str, t: float, *, frame: str | None = "ZnJhbWU=",
+            budget_ms: float | None = 50.0, ahead_m: float | None = None) -> DecideRequest:
+    return DecideRequest(stream_id=stream, timestamp=t, scene=scene(ahead_m), frame=frame,
+                         budget_ms=budget_ms)
+
+
+def run(body: Callable[[], Awaitable[None]]) -> None:
+    asyncio.run(body())
+
+
+def test_interval_respected_over_a_simulated_stream() -> None:
+    async def body() -> None:
+        mllm = FakeMllm("normal")
+        svc = service(mllm=mllm)
+        sources = []
+        for i in range(201):  # 20 s at 10 Hz, the rules say normal throughout
+            out = await svc.decide(request("car", i * 0.1))
+            sources.append(out.source)
+        await svc.aclose()
+        # calls at t = 0, 2.5, 5.0, ..., 20.0: one every mllm_interval_s
+        assert len(mllm.requests) == 9
+        assert sources.count(Source.MLLM) == 9
+        # in between, the verdict applies while fresh (3 s > 2.5 s): cached, never stale
+        assert sources.count(Source.MLLM_CACHED) == 192
+    run(body)
+
+
+def test_non_normal_rule_asks_every_time_but_one_call_in_flight() -> None:
+    async def body() -> None:
+        mllm = FakeMllm("emergency_braking", p=0.9, delay_s=0.2)
+        svc = service(rule=FakeRule(rule_decision("emergency_braking", 1.5)), mllm=mllm)
+        outs = [await svc.decide(request("car", i * 0.05, budget_ms=20)) for i in range(6)]
+        assert len(mllm.requests) == 1 and mllm.max_concurrent == 1
+        assert {o.fallback_reason for o in outs} == {FallbackReason.MLLM_TIMEOUT}
+        assert all(o.action == "emergency_braking" and o.source == "rule" for o in outs)
+        await asyncio.sleep(0.25)  # the call ends in the background
+        out = await svc.decide(request("car", 0.4, budget_ms=20))
+        assert out.source in (Source.MLLM_CACHED, Source.MLLM)
+        await svc.aclose()
+    run(body)
+
+
+def test_slow_mllm_answer_in_budget_then_cached_verdict() -> None:
+    async def body() -> None:
+        mllm = FakeMllm("early_warning", p=0.35, delay_s=0.15)
+        svc = service(mllm=mllm)
+        t = time.perf_counter()
+        first = await svc.decide(request("car", 0.0, budget_ms=30))
+        elapsed_ms = (time.perf_counter() - t) * 1e3
+        assert elapsed_ms < 30
+        assert (first.source, first.fallback_reason) == (Source.RULE, FallbackReason.MLLM_TIMEOUT)
+        await asyncio.sleep(0.2)
+        later = await svc.decide(request("car", 0.5, budget_ms=30))
+        assert (later.source, later.action, later.brake_signal) == (Source.MLLM_CACHED,
+                                                                    "early_warning", 0.35)
+        assert later.mllm_age_s == 0.5 and later.fallback_reason is None
+        stale = await svc.decide(request("car", 3.01, frame=None, budget_ms=30))
+        assert stale.source == Source.RULE and stale.mllm is None  # 3.01 s > mllm_fresh_s
+        await svc.aclose()
+    run(body)
+
+
+def test_fast_mllm_decides_fresh() -> None:
+    async def body() -> None:
+        svc = service(rule=FakeRule(rule_decision("emergency_braking", 1.5)),
+                      mllm=FakeMllm("normal", p=0.05, delay_s=0.005))
+        out = await svc.decide(request("car", 0.0))
+        assert (out.action, out.brake, out.source, out.brake_signal) == ("normal", False,
+                                                                         Source.MLLM, 0.05)
+        assert out.mllm is not None and out.mllm_age_s == 0.0 and out.timings_ms.mllm
+        await svc.aclose()
+    run(body)
+
+
+def test_no_frame_no_mllm_call() -> None:
+    async def body() -> None:
+        mllm = FakeMllm("emergency_braking")
+        svc = service(rule=FakeRule(rule_decision("emergency_braking", 1.5)), mllm=mllm)
+        out = await svc.decide(request("car", 0.0, frame=None))
+        assert not mllm.requests and out.source == Source.RULE and out.fallback_reason is None
+        await svc.aclose()
+    run(body)
+
+
+def test_dead_mllm_opens_the_breaker_and_costs_nothing() -> None:
+    async def body() -> None:
+        mllm = FakeMllm(fail="unavailable")
+        svc = service(rule=FakeRule(rule_decision("early_warning", 2.5)), mllm=mllm,
+                      breaker_failures=3)
+        outs = [await svc.decide(request("car", i * 0.1)) for i in range(10)]
+        assert len(mllm.requests) == 3  # then the breaker is open: no more calls
+        assert {o.fallback_reason for o in outs} == {FallbackReason.MLLM_UNAVAILABLE}
+        assert all(o.timings_ms.total < 10 for o in outs[3:])
+        assert all(o.timings_ms.mllm is None for o in outs[3:])
+        await svc.aclose()
+    run(body)
+
+
+def test_mllm_error_is_reported() -> None:
+    async def body() -> None:
+        svc = service(rule=FakeRule(rule_decision("early_warning", 2.5)),
+                      mllm=FakeMllm(fail="timeout"))
+        out = await svc.decide(request("car", 0.0))
+        assert out.fallback_reason == FallbackReason.MLLM_TIMEOUT and out.source == "rule"
+        await svc.aclose()
+    run(body)
+
+
+def test_bounded_concurrency_towards_the_mllm() -> None:
+    async def body() -> None:
+        mllm = FakeMllm("normal", delay_s=0.3)
+        svc = service(rule=FakeRule(rule_decision("early_warning", 2.5)), mllm=mllm,
+                      mllm_max_inflight=2, budget_ms=10)
+        outs = [await svc.decide(request(f"car-{i}", 0.0)) for i in range(5)]
+        assert len(mllm.requests) == 2
+        assert [o.fallback_reason for o in outs] == [FallbackReason.MLLM_TIMEOUT] * 2 + \
+            [FallbackReason.MLLM_UNAVAILABLE] * 3
+        await svc.aclose()
+    run(body)
+
+
+def test_rule_service_down_or_late_gives_the_in_process_decision() -> None:
+    async def body() -> None:
+        for rule in (FakeRule(fail=True), FakeRule(rule_decision("normal"), delay_s=1.0)):
+            svc = service(rule=rule, mllm=None)
+            t = time.perf_counter()
+            out = await svc.decide(request("car", 0.0, ahead_m=15.0, budget_ms=50))
+            assert (time.perf_counter() - t) * 1e3 < 50
+            assert out.fallback_reason == FallbackReason.RULE_SERVICE_UNAVAILABLE
+            assert out.action == "emergency_braking" and out.rule.critical_agent_id == "veh-7"
+            await svc.aclose()
+    run(body)
+
+
+def test_tiny_budget_skips_the_rule_service() -> None:
+    async def body() -> None:
+        rule = FakeRule()
+        svc = service(rule=rule, mllm=None, margin_ms=1.0)
+        out = await svc.decide(request("car", 0.0, budget_ms=4))
+        assert rule.calls == 0 and out.fallback_reason == "rule_service_unavailable"
+        await svc.aclose()
+    run(body)
+
+
+def test_every_decision_is_logged(tmp_path: Path) -> None:
+    async def body() -> None:
+        log = DecisionLog(tmp_path / "d.jsonl")
+        svc = service(mllm=FakeMllm("normal"), log=log)
+        for i in range(5):
+            await svc.decide(request("car", i * 0.1), request_id=f"r{i}")
+        await svc.aclose()
+        records = read_log(tmp_path / "d.jsonl")
+        assert [r["request_id"] for r in records] == [f"r{i}" for i in range(5)]
+        first = records[0]
+        assert {"stream_id", "timestamp", "input_sha256", "rule", "mllm", "action", "source",
+                "fallback_reason", "reason"} <= set(first)
+        assert first["mllm"]["action"] == "normal" and first["rule"]["action"] == "normal"
+        assert len({r["input_sha256"] for r in records}) == 1  # same scene and frame
+    run(body)
