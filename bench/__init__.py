@@ -1,0 +1,1 @@
+"""Benchmarks: latency tables printed with the machine noted (not run by `make test`)."""

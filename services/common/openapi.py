@@ -1,0 +1,32 @@
+"""Document request bodies that routes parse themselves (see `parse_body`)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+from pydantic import BaseModel
+
+__all__ = ["body_schema"]
+
+
+def body_schema(app: FastAPI, model: type[BaseModel]) -> dict[str, Any]:
+    """`openapi_extra` for a route whose JSON body is `model`; registers its schemas."""
+    schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
+    defs = schema.pop("$defs", {})
+    defs[model.__name__] = schema
+    previous = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            previous()
+            if app.openapi_schema is None:  # FastAPI's default caches; be safe anyway
+                app.openapi_schema = get_openapi(title=app.title, version=app.version,
+                                                 routes=app.routes)
+            app.openapi_schema.setdefault("components", {}).setdefault("schemas", {}).update(defs)
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+    return {"requestBody": {"required": True, "content": {"application/json": {
+        "schema": {"$ref": f"#/components/schemas/{model.__name__}"}}}}}

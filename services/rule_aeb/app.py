@@ -1,0 +1,58 @@
+"""The rule service's HTTP shell: `POST /v1/assess` over the pure core.
+
+The core runs on the event loop: one assessment is a fraction of a millisecond and bounded
+by the list caps, so a thread hop would cost more than it saves.
+"""
+
+from __future__ import annotations
+
+import time
+
+from fastapi import FastAPI, Request
+from fastapi.responses import Response
+from prometheus_client import CollectorRegistry, Counter, Histogram
+
+from proto import Action, RuleDecision, Scene
+from services.common import install_common, parse_body
+from services.common.openapi import body_schema
+
+from .decide import assess
+from .settings import RuleServiceSettings
+
+__all__ = ["create_app"]
+
+_LATENCY_BUCKETS = (5e-5, 1e-4, 2e-4, 3e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2, 5e-2, 0.1, 1.0)
+
+
+def create_app(settings: RuleServiceSettings | None = None) -> FastAPI:
+    settings = settings or RuleServiceSettings()
+    registry = CollectorRegistry()
+    compute = Histogram("dual_aeb_rule_compute_seconds", "Rule core time per assessment",
+                        buckets=_LATENCY_BUCKETS, registry=registry)
+    request_time = Histogram("dual_aeb_rule_request_seconds",
+                             "Time from body received to answer ready, parsing included",
+                             buckets=_LATENCY_BUCKETS, registry=registry)
+    decisions = Counter("dual_aeb_rule_decisions_total", "Decisions by action",
+                        ["action"], registry=registry)
+    for action in Action:
+        decisions.labels(action.value)
+
+    app = FastAPI(title="Dual-AEB rule service", version="0.1.0",
+                  description="Rule-based AEB (the quick path): Algorithm 1 of Dual-AEB.")
+    install_common(app, registry=registry, ready=lambda: True)
+
+    @app.post("/v1/assess", response_model=RuleDecision,
+              openapi_extra=body_schema(app, Scene),
+              responses={413: {"description": "body too large"},
+                         422: {"description": "invalid scene; names the field"}})
+    async def assess_route(request: Request) -> Response:
+        scene = await parse_body(request, Scene, settings.limits, settings.max_body_bytes)
+        start = time.perf_counter()
+        decision = assess(scene, settings.core)
+        compute.observe(decision.compute_ms / 1e3)
+        decisions.labels(decision.action.value).inc()
+        body = decision.model_dump_json()
+        request_time.observe(time.perf_counter() - start)
+        return Response(content=body, media_type="application/json")
+
+    return app

@@ -1,0 +1,134 @@
+"""The decision policy: from C_t and TTC_t to an action, its reason, and the AEB-Prompt.
+
+Algorithm 1 triggers at step t when C_t or TTC_t < `ttc_threshold` (and, when configured,
+when the ego's footprint leaves the drivable area). Each trigger has an *infraction time*:
+t for a collision (the first contact refined within its step), t + TTC_t for a TTC trigger,
+t for leaving the drivable area.
+
+- `policy = "paper"`: emergency braking iff any step triggered, else normal (Algorithm 1).
+- `policy = "graded"` (default): emergency braking when the earliest infraction time is at
+  most `emergency_time` (NAVSIM's emergency-brake reference, 2.0 s); early warning for a
+  later trigger, or when TTC_t falls below the looser `warning_ttc` (1.7 s, Euro NCAP's
+  latest acceptable forward-collision warning) at some step; normal otherwise.
+
+Ties are broken by time, then collision before TTC before drivable area, then by the agent's
+order in the request, so the same scene always gives the same decision.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+from proto import Action, Scene
+from proto.rule import Reason, RuleDecision
+
+from .agents import rollout_agents
+from .config import RuleConfig
+from .ego import rollout_ego
+from .prompt import aeb_prompt
+from .triggers import Triggers, evaluate_triggers, n_offsets
+
+__all__ = ["assess", "drivable_area"]
+
+_RULE_ORDER = {"collision": 0, "ttc": 1, "drivable_area": 2, "warning_ttc": 3}
+
+
+@dataclass(frozen=True, order=True)
+class _Candidate:
+    infraction_time: float
+    rule_rank: int
+    agent_index: int
+    step: int
+    rule: str
+    ttc: float | None
+
+
+def drivable_area(scene: Scene) -> shapely.Geometry | None:
+    """The union of the scene's drivable-area polygons (repaired if self-intersecting)."""
+    if not scene.drivable_area:
+        return None
+    polys = shapely.make_valid(shapely.polygons([np.asarray(r, dtype=float)
+                                                 for r in scene.drivable_area]))
+    area = shapely.union_all(polys)
+    shapely.prepare(area)
+    return area
+
+
+def _earliest(trig: Triggers, times: np.ndarray, bound: float, rule: str,
+              with_collisions: bool) -> _Candidate | None:
+    """The earliest infraction among collisions (optional) and TTC_t below `bound`."""
+    best: _Candidate | None = None
+    if with_collisions and np.isfinite(trig.contact_time).any():
+        i = int(np.argmin(trig.contact_time))
+        best = _Candidate(float(trig.contact_time[i]), _RULE_ORDER["collision"], i,
+                          int(trig.collision[i].argmax()), "collision", None)
+    below = trig.ttc < bound  # (n_agents, n_steps)
+    if below.any():
+        when = np.where(below, times[None, :] + trig.ttc, np.inf)
+        i, k = np.unravel_index(int(np.argmin(when)), when.shape)
+        cand = _Candidate(float(when[i, k]), _RULE_ORDER[rule], int(i), int(k), rule,
+                          float(trig.ttc[i, k]))
+        best = cand if best is None else min(best, cand)
+    return best
+
+
+def assess(scene: Scene, config: RuleConfig | None = None) -> RuleDecision:
+    """The rule-based AEB decision for one scene (pure: no I/O, no randomness)."""
+    start = time.perf_counter()
+    config = (config or RuleConfig()).with_params(scene.params)
+    ego = rollout_ego(scene, config)
+    grid = config.dt * np.arange(config.n_steps + n_offsets(config) + 1)
+    agents = rollout_agents(scene.agents, grid)
+    area = drivable_area(scene)
+    trig = evaluate_triggers(ego, agents, config, area)
+
+    step_trigger = trig.collision.any(axis=0) | (trig.ttc < config.ttc_threshold).any(axis=0)
+    exit_steps = np.nonzero(trig.off_area_steps)[0]
+    exit_time = float(ego.times[exit_steps[0]]) if len(exit_steps) else None
+    if config.brake_on_drivable_area_exit:
+        step_trigger |= trig.off_area_steps
+    trigger_times = [round(float(t), 6) for t in ego.times[step_trigger]]
+
+    trigger = _earliest(trig, ego.times, config.ttc_threshold, "ttc", with_collisions=True)
+    if config.brake_on_drivable_area_exit and exit_time is not None:
+        area_cand = _Candidate(exit_time, _RULE_ORDER["drivable_area"], -1,
+                               int(exit_steps[0]), "drivable_area", None)
+        trigger = area_cand if trigger is None else min(trigger, area_cand)
+
+    chosen: _Candidate | None = trigger
+    if config.policy == "paper":
+        action = Action.EMERGENCY_BRAKING if trigger is not None else Action.NORMAL
+    elif trigger is not None and trigger.infraction_time <= config.emergency_time:
+        action = Action.EMERGENCY_BRAKING
+    elif trigger is not None:
+        action = Action.EARLY_WARNING
+    else:
+        chosen = _earliest(trig, ego.times, config.warning_ttc, "warning_ttc",
+                           with_collisions=False)
+        action = Action.EARLY_WARNING if chosen is not None else Action.NORMAL
+
+    agent = scene.agents[chosen.agent_index] if chosen and chosen.agent_index >= 0 else None
+    if chosen is None:
+        reason = Reason(rule="none")
+    else:
+        reason = Reason(rule=chosen.rule, agent_id=agent.id if agent else None,
+                        step_time=round(float(ego.times[chosen.step]), 6),
+                        infraction_time=round(chosen.infraction_time, 6), ttc=chosen.ttc)
+    contact = trig.contact_time
+    ttc_value = float(contact.min()) if np.isfinite(contact).any() else None
+    return RuleDecision(
+        action=action,
+        brake=action is Action.EMERGENCY_BRAKING,
+        time_to_collision=None if ttc_value is None else round(ttc_value, 6),
+        trigger_times=trigger_times,
+        critical_agent_id=agent.id if agent else None,
+        aeb_prompt=aeb_prompt(action, reason, scene.ego, agent, config.horizon),
+        compute_ms=round((time.perf_counter() - start) * 1e3, 4),
+        reason=reason,
+        policy=config.policy,
+        drivable_area_exit_time=exit_time,
+    )

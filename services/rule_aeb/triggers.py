@@ -1,0 +1,171 @@
+"""Algorithm 1's per-step quantities for every agent at once: collision C_t and TTC_t.
+
+Definitions (steps t = 0, dt, ..., horizon of the ego's rollout along its plan):
+
+- C_t (collision): the ego's footprint at t overlaps agent i's box at t (touching counts).
+- TTC_t (time to collision at step t): the smallest d in {dt, 2 dt, ...}, d < the larger of
+  `ttc_threshold` and `warning_ttc`, at which the ego, continuing from its step-t pose at its
+  step-t speed and heading (constant velocity, as nuPlan and NAVSIM project it), overlaps
+  agent i at t + d (the agent following its own rollout); infinite when there is none or the
+  ego is stopped (speed < `stopped_speed`).
+
+Contacts from behind (the agent's centre at a bearing beyond `rear_angle_deg` from the
+ego's heading) are rear-end hits that braking cannot avoid, and are not counted (NAVSIM
+does not count them at fault). With a drivable area D, TTC_t ignores agents whose boxes
+stay wholly outside D over the whole rollout: a constant-velocity projection that leaves the
+road on a curve must not brake for cars parked off it. C_t is never filtered by D: if the
+plan itself drives into something, that is a collision wherever it is.
+
+Every geometric test runs on batched arrays, in three stages: agents whose whole rollout
+stays clear of the ego's swept bounding box are dropped; bounding circles filter the
+(agent, step[, offset]) pairs; the exact separating-axis test decides the rest.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+from .agents import AgentRollout
+from .config import RuleConfig
+from .ego import EgoRollout
+from .geometry import PoseIdx, box_corners, boxes_overlap, circles_may_touch
+
+__all__ = ["Triggers", "evaluate_triggers", "n_offsets"]
+
+_REFINE_SAMPLES = 16  # contact time resolution within a step: dt / 16
+
+
+@dataclass(frozen=True)
+class Triggers:
+    collision: np.ndarray  # (n_agents, n_steps + 1) bool, C_t per agent
+    ttc: np.ndarray  # (n_agents, n_steps + 1) [s] TTC_t per agent, inf when none
+    contact_time: np.ndarray  # (n_agents,) [s] first contact, refined within its step; inf
+    off_area_steps: np.ndarray  # (n_steps + 1,) bool: ego footprint leaves the drivable area
+
+
+def n_offsets(config: RuleConfig) -> int:
+    """Number of projection offsets d = j dt (j >= 1) strictly below the larger TTC bound."""
+    limit = max(config.ttc_threshold, config.warning_ttc)
+    return max(0, math.ceil(limit / config.dt - 1e-9) - 1)
+
+
+def _from_behind(ego_pose: np.ndarray, agent_xy: np.ndarray, rear_angle: float) -> np.ndarray:
+    """True for agents whose centre now lies beyond `rear_angle` [rad] of the ego's heading."""
+    d = agent_xy - ego_pose[:2]
+    bearing = np.arctan2(d[:, 1], d[:, 0]) - ego_pose[PoseIdx.HEADING]
+    bearing = (bearing + np.pi) % (2 * np.pi) - np.pi
+    return np.abs(bearing) > rear_angle
+
+
+def _refine(ego: EgoRollout, agents: AgentRollout, agent_idcs: np.ndarray, step: int
+            ) -> np.ndarray:
+    """Contact times in (t_{step-1}, t_step]: the first of `_REFINE_SAMPLES` sub-steps whose
+    linearly interpolated poses overlap, all tested in one batch."""
+    frac = np.arange(1, _REFINE_SAMPLES + 1) / _REFINE_SAMPLES  # (r,)
+    e0, e1 = ego.poses[step - 1], ego.poses[step]
+    e_sub = e0 + frac[:, None] * (e1 - e0)  # (r, 3)
+    a0, a1 = agents.poses[agent_idcs, step - 1], agents.poses[agent_idcs, step]  # (m, 3)
+    a_sub = a0[:, None] + frac[None, :, None] * (a1 - a0)[:, None]  # (m, r, 3)
+    hit = boxes_overlap(e_sub[None], ego.length, ego.width, a_sub,
+                        agents.length[agent_idcs, None], agents.width[agent_idcs, None])
+    hit[:, -1] = True  # the step itself overlaps
+    return ego.times[step - 1] + frac[hit.argmax(axis=1)] * (ego.times[step] - ego.times[step - 1])
+
+
+def _off_area(ego: EgoRollout, area: shapely.Geometry | None) -> np.ndarray:
+    """Steps whose ego footprint is not covered by the drivable area."""
+    if area is None:
+        return np.zeros(len(ego.times), dtype=bool)
+    corners = box_corners(ego.poses, ego.length, ego.width)  # (n_steps, 4, 2)
+    lo, hi = corners.min(axis=(0, 1)), corners.max(axis=(0, 1))
+    if shapely.covered_by(shapely.box(lo[0], lo[1], hi[0], hi[1]), area):
+        return np.zeros(len(ego.times), dtype=bool)  # the whole swept box is on the road
+    return ~shapely.covered_by(shapely.polygons(corners), area)
+
+
+def _offroad(lo: np.ndarray, hi: np.ndarray, area: shapely.Geometry) -> np.ndarray:
+    """True for agents whose rollout's bounding box (lo, hi: (k, 2)) misses `area`
+    entirely: their boxes then stay wholly outside it the whole time."""
+    return ~shapely.intersects(shapely.box(lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]), area)
+
+
+def _agent_bounds(agents: AgentRollout) -> tuple[np.ndarray, np.ndarray]:
+    """Bounding box (lo, hi: (n_agents, 2)) of each agent's boxes over its whole rollout."""
+    reach = 0.5 * np.hypot(agents.length, agents.width)[:, None]
+    xy = agents.poses[..., :2]
+    return xy.min(axis=1) - reach, xy.max(axis=1) + reach
+
+
+def evaluate_triggers(ego: EgoRollout, agents: AgentRollout, config: RuleConfig,
+                      area: shapely.Geometry | None) -> Triggers:
+    """C_t and TTC_t for all agents; `agents` must cover times 0 .. (n_steps + n_offsets) dt."""
+    n_agents, n_times = agents.poses.shape[:2]
+    n_steps = len(ego.times)  # steps incl. t = 0
+    n_off = n_times - n_steps
+    collision = np.zeros((n_agents, n_steps), dtype=bool)
+    ttc = np.full((n_agents, n_steps), np.inf)
+    contact_time = np.full(n_agents, np.inf)
+    off_area = _off_area(ego, area)
+    if n_agents == 0:
+        return Triggers(collision, ttc, contact_time, off_area)
+
+    # the ego at step t projected at constant velocity by offset d = j dt (j = 0: itself)
+    offsets = config.dt * np.arange(n_off + 1)  # (n_off + 1,)
+    heading = ego.poses[:, PoseIdx.HEADING]
+    direction = np.stack([np.cos(heading), np.sin(heading)], axis=-1)  # (n_steps, 2)
+    proj = np.empty((n_steps, n_off + 1, 3))
+    proj[..., :2] = ego.poses[:, None, :2] + (ego.speeds[:, None, None] * offsets[None, :, None]
+                                              * direction[:, None, :])
+    proj[..., 2] = heading[:, None]
+    moving = ego.speeds >= config.stopped_speed  # (n_steps,)
+    valid = np.ones((n_steps, n_off + 1), dtype=bool)  # offsets j >= 1 only while moving
+    valid[:, 1:] = moving[:, None]
+
+    ego_radius = 0.5 * math.hypot(ego.length, ego.width)
+    swept = proj[valid][:, :2]
+    a_lo, a_hi = _agent_bounds(agents)
+    relevant = np.all((a_lo <= swept.max(axis=0) + ego_radius)
+                      & (a_hi >= swept.min(axis=0) - ego_radius), axis=1)
+    relevant &= ~_from_behind(ego.poses[0], agents.poses[:, 0, :2],
+                              math.radians(config.rear_angle_deg))
+    idcs = np.nonzero(relevant)[0]  # (m,) agents that may matter
+    if len(idcs) == 0:
+        return Triggers(collision, ttc, contact_time, off_area)
+    length, width = agents.length[idcs], agents.width[idcs]
+    radius = 0.5 * np.hypot(length, width)
+
+    # pairs (agent, step t, offset d): projected ego vs the agent at t + d; d = 0 is C_t
+    later = np.arange(n_steps)[:, None] + np.arange(n_off + 1)[None, :]  # (n_steps, n_off + 1)
+    future = agents.poses[idcs[:, None, None], later[None]]  # (m, n_steps, n_off + 1, 3)
+    cand = circles_may_touch(proj[None, ..., :2], ego_radius, future[..., :2],
+                             radius[:, None, None]) & valid[None]
+    ai, ki, ji = np.nonzero(cand)
+    hit = boxes_overlap(proj[ki, ji], ego.length, ego.width, future[ai, ki, ji],
+                        length[ai], width[ai])
+    at_once = ji == 0
+    c_hit = hit & at_once
+    collision[idcs[ai[c_hit]], ki[c_hit]] = True
+    t_hit = hit & ~at_once
+    if area is not None and t_hit.any():
+        # TTC_t ignores agents that never touch the drivable area
+        offroad = np.zeros(n_agents, dtype=bool)
+        hit_agents = idcs[np.unique(ai[t_hit])]
+        offroad[hit_agents] = _offroad(a_lo[hit_agents], a_hi[hit_agents], area)
+        t_hit &= ~offroad[idcs[ai]]
+    # the smallest offset per (agent, step); where C_t holds TTC_t is 0, and C_t covers it
+    np.minimum.at(ttc, (idcs[ai[t_hit]], ki[t_hit]), offsets[ji[t_hit]])
+    ttc[collision] = np.inf
+
+    hit_any = collision.any(axis=1)
+    if hit_any.any():
+        first = np.where(hit_any, collision.argmax(axis=1), n_steps)
+        step = int(first.min())
+        contact_time[hit_any] = ego.times[first[hit_any]]
+        if step > 0:
+            at_step = np.nonzero(first == step)[0]
+            contact_time[at_step] = _refine(ego, agents, at_step, step)
+    return Triggers(collision, ttc, contact_time, off_area)
