@@ -57,8 +57,12 @@ def create_app(settings: MLLMSettings | None = None, runner: BatchRunner | None 
 
         async def load() -> None:
             nonlocal engine
-            model = loaded if loaded is not None else await asyncio.to_thread(
-                load_runner, settings)
+            try:
+                model = loaded if loaded is not None else await asyncio.to_thread(
+                    load_runner, settings)
+            except Exception:
+                log.exception("the MLLM model failed to load; /readyz stays 503")
+                raise
             engine = Engine(model.run_batch, max_batch_size=settings.max_batch_size,
                             max_wait_ms=settings.max_wait_ms, max_queue=settings.max_queue,
                             metrics=metrics)

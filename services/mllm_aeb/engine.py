@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 from proto import Mode
 
-from .errors import DeadlineExceeded, EngineClosed, ModelFailure, QueueFull
+from .errors import ClientDisconnected, DeadlineExceeded, EngineClosed, ModelFailure, QueueFull
 from .metrics import MLLMMetrics
 from .runner import Job, Result
 
@@ -171,9 +171,8 @@ class Engine:
         if ticket in self._queue:
             self._queue.remove(ticket)
             self.metrics.queue_depth.set(len(self._queue))
-            self.metrics.outcome(ticket.mode.value, "disconnected")
-            if ticket.future is not None and not ticket.future.done():
-                ticket.future.cancel()
+            self._fail(ticket, ClientDisconnected("the client disconnected while queued"),
+                       "disconnected")
             return True
         return False
 

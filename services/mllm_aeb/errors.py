@@ -7,6 +7,7 @@
           +-- EngineClosed       503  the service is shutting down
           +-- DeadlineExceeded   504  deadline_ms passed before an answer; no more compute spent
           +-- ModelFailure       500  the model raised on a batch (a server fault, not the client's)
+          +-- ClientDisconnected 499  the client left while queued; nobody reads this answer
     FrameError -> pydantic ValidationError   422  loc ["body", "frames", i]
 """
 
@@ -18,7 +19,7 @@ from services.common.http import ServiceError
 
 from .frames import FrameError
 
-__all__ = ["DeadlineExceeded", "EngineClosed", "MLLMError", "ModelFailure", "NotReady",
+__all__ = ["ClientDisconnected", "DeadlineExceeded", "EngineClosed", "MLLMError", "ModelFailure", "NotReady",
            "QueueFull", "frame_validation_error"]
 
 
@@ -44,6 +45,10 @@ class DeadlineExceeded(MLLMError):
 
 class ModelFailure(MLLMError):
     status = 500
+
+
+class ClientDisconnected(MLLMError):
+    status = 499  # nginx's "client closed request"
 
 
 def frame_validation_error(err: FrameError) -> ValidationError:
