@@ -27,8 +27,8 @@ from dataclasses import dataclass, field
 from proto import Mode
 
 from .errors import ClientDisconnected, DeadlineExceeded, EngineClosed, ModelFailure, QueueFull
+from .jobs import Job, Result
 from .metrics import MLLMMetrics
-from .runner import Job, Result
 
 __all__ = ["Engine", "Served", "Step", "Ticket", "schedule"]
 

@@ -19,7 +19,8 @@ from services.common.http import ServiceError
 
 from .frames import FrameError
 
-__all__ = ["ClientDisconnected", "DeadlineExceeded", "EngineClosed", "MLLMError", "ModelFailure", "NotReady",
+__all__ = ["ClientDisconnected", "DeadlineExceeded", "EngineClosed", "MLLMError", "ModelFailure",
+           "NotReady",
            "QueueFull", "frame_validation_error"]
 
 

@@ -47,7 +47,8 @@ __all__ = [
 ]
 
 SYSTEM: Final = "You are an intelligent driving assistant."
-Q_SCENARIO: Final = "Describe the environmental conditions in the video where the ego car is driving."
+Q_SCENARIO: Final = ("Describe the environmental conditions in the video where the ego car "
+                     "is driving.")
 Q_OBJECTS: Final = "What should I be aware of while driving in this area?"
 Q_DECISION: Final = "Considering the current driving conditions, what should I do?"
 

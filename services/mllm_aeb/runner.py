@@ -18,39 +18,19 @@ after the final norm).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
 import torch
 from transformers import DynamicCache
 
-from proto import Action, Mode
+from proto import Mode
 
 from .frames import Preprocessing
+from .jobs import Job, Result
 from .model import DualAEBModel
 from .prompts import VIDEO, Piece, continuation, opening, parse_action, rounds
 
-__all__ = ["Job", "ModelRunner", "Result"]
-
-
-@dataclass(frozen=True)
-class Job:
-    """One request's model inputs."""
-
-    pixel_values: np.ndarray  # (F, 3, H, W) float32, preprocessed
-    aeb_prompt: str
-    mode: Mode
-
-
-@dataclass(frozen=True)
-class Result:
-    action: Action
-    brake_probability: float
-    answers: dict[str, str] = field(default_factory=dict)  # round name -> answer text
-    action_source: Literal["answer", "distribution"] = "distribution"
-    prefill_tokens: int = 0  # real tokens of the first forward (video placeholders included)
-    fed_tokens: int = 0  # real tokens over all forwards
+__all__ = ["Job", "ModelRunner", "Result"]  # Job, Result re-exported from .jobs
 
 
 class _KV:

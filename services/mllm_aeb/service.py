@@ -17,7 +17,7 @@ from .config import MLLMSettings
 from .engine import Engine
 from .errors import DeadlineExceeded, frame_validation_error
 from .frames import FrameError, Preprocessing, decode_frames
-from .runner import Job, Result
+from .jobs import Job, Result
 
 __all__ = ["BatchRunner", "MLLMService"]
 

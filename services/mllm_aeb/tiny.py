@@ -116,7 +116,7 @@ def build_tiny(out_dir: str | Path) -> Path:
 
 
 def ensure_tiny(cache_dir: str | Path) -> Path:
-    """The tiny model in `cache_dir`, built there on first use (atomically: build beside, rename)."""
+    """The tiny model in `cache_dir`, built on first use (atomically: build beside, rename)."""
     cache_dir = Path(cache_dir)
     if (cache_dir / "dual_aeb.json").is_file() and (cache_dir / "model.safetensors").is_file():
         return cache_dir

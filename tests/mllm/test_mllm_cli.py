@@ -68,3 +68,11 @@ def test_serve_mllm_without_model_builds_the_tiny_one_into_the_cache(tmp_path):
     finally:
         proc.terminate()
         proc.wait(timeout=30)
+
+
+def test_the_package_surface_is_light_and_complete():
+    code = ("import sys, services.mllm_aeb as m; "
+            "assert 'torch' not in sys.modules, 'torch imported'; "
+            "missing = [n for n in m.__all__ if not hasattr(m, n)]; "
+            "assert not missing, missing")
+    subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True)

@@ -10,7 +10,7 @@ import pytest
 from proto import Action, Mode
 from services.mllm_aeb.engine import Engine, Ticket, schedule
 from services.mllm_aeb.errors import DeadlineExceeded, QueueFull
-from services.mllm_aeb.runner import Job, Result
+from services.mllm_aeb.jobs import Job, Result
 
 PIX = np.zeros((1, 3, 4, 4), np.float32)
 

@@ -4,8 +4,13 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from services.mllm_aeb.frames import FrameError, Preprocessing, decode_frame, decode_frames, \
-    encode_frame
+from services.mllm_aeb.frames import (
+    FrameError,
+    Preprocessing,
+    decode_frame,
+    decode_frames,
+    encode_frame,
+)
 
 PREP = Preprocessing(height=8, width=8)
 

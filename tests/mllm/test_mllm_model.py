@@ -11,11 +11,13 @@ from conftest import make_frames
 
 from proto import Action, Mode
 from services.mllm_aeb.frames import decode_frames
+from services.mllm_aeb.jobs import Job
 from services.mllm_aeb.model import HEAD_FILE, DualAEBModel
-from services.mllm_aeb.runner import Job, ModelRunner
+from services.mllm_aeb.runner import ModelRunner
 from services.mllm_aeb.tiny import build_tiny
 
-REFERENCE = Path(__file__).parents[2] / "services/mllm_aeb/reference/llava-onevision-qwen2-0.5b-ov-hf"
+REFERENCE = (Path(__file__).parents[2] / "services/mllm_aeb/reference"
+             / "llava-onevision-qwen2-0.5b-ov-hf")
 
 
 def _hashes(d: Path) -> dict[str, str]:

@@ -11,7 +11,7 @@ from services.mllm_aeb.config import MLLMSettings
 from services.mllm_aeb.engine import Engine
 from services.mllm_aeb.errors import ClientDisconnected, DeadlineExceeded
 from services.mllm_aeb.frames import Preprocessing
-from services.mllm_aeb.runner import Result
+from services.mllm_aeb.jobs import Result
 from services.mllm_aeb.service import MLLMService
 
 
