@@ -28,7 +28,7 @@ class AgentRollout:
 def _kinematic(state: np.ndarray, times: np.ndarray) -> np.ndarray:
     """state (n, 6): x, y, heading, speed, acceleration, yaw_rate -> poses (n, n_times, 3)."""
     x0, y0, h0, v0, a, w = (state[:, i, None] for i in range(6))
-    braking = a < 0
+    braking = a < -1e-6  # [m/s^2] tinier decelerations never stop within a horizon
     t_stop = np.divide(-v0, a, out=np.full_like(a, np.inf), where=braking)  # (n, 1) [s]
     t_eff = np.minimum(times[None, :], t_stop)  # (n, n_times) time spent moving
     arc = v0 * t_eff + 0.5 * a * t_eff**2  # distance along the path since t = 0

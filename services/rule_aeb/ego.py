@@ -42,6 +42,29 @@ class EgoRollout:
     width: float
 
 
+_EXTENSION_SEGMENTS = 3  # path continued past the plan's end, for the lookahead
+
+
+def _extend(cx: list[float], cy: list[float]) -> None:
+    """Continue the path past its end by repeating its last segment, turned by the angle
+    between its last two segments (so a turn keeps turning and a straight goes on)."""
+    if len(cx) < 2:
+        return
+    dx, dy = cx[-1] - cx[-2], cy[-1] - cy[-2]
+    if dx * dx + dy * dy < 1e-12:
+        return
+    turn = 0.0
+    if len(cx) >= 3:
+        px, py = cx[-2] - cx[-3], cy[-2] - cy[-3]
+        if px * px + py * py > 1e-12:
+            turn = math.atan2(px * dy - py * dx, px * dx + py * dy)
+    cos_t, sin_t = math.cos(turn), math.sin(turn)
+    for _ in range(_EXTENSION_SEGMENTS):
+        dx, dy = cos_t * dx - sin_t * dy, sin_t * dx + cos_t * dy
+        cx.append(cx[-1] + dx)
+        cy.append(cy[-1] + dy)
+
+
 def _planned_path(scene: Scene, half_wheelbase: float) -> tuple[list[float], list[float],
                                                                  list[float], list[float]]:
     """Rear-axle path points (xs, ys), their arc lengths, and the plan's times (with t = 0).
@@ -52,6 +75,7 @@ def _planned_path(scene: Scene, half_wheelbase: float) -> tuple[list[float], lis
     cx = [ego.x] + [p.x for p in scene.plan]
     cy = [ego.y] + [p.y for p in scene.plan]
     times = [0.0] + [p.t for p in scene.plan]
+    _extend(cx, cy)
     # tangent heading at each point: the ego's own, then each arriving segment's (or the
     # previous heading where the plan stands still)
     heading = ego.heading
@@ -129,7 +153,7 @@ def rollout_ego(scene: Scene, config: RuleConfig) -> EgoRollout:
     x, y = xs[0], ys[0]
     heading, v, s = ego.heading, ego.speed, 0.0
     lane = _Path(xs, ys, arc)
-    s_ref, v_ref = _reference(arc, plan_times, n, dt)
+    s_ref, v_ref = _reference(arc[:len(plan_times)], plan_times, n, dt)
     a_ref = [(v_ref[k + 1] - v_ref[k]) / dt for k in range(n)]
 
     def steer_command(v_now: float, s_now: float) -> float:

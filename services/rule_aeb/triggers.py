@@ -87,10 +87,13 @@ def _off_area(ego: EgoRollout, area: shapely.Geometry | None) -> np.ndarray:
     return ~shapely.covered_by(shapely.polygons(corners), area)
 
 
-def _offroad(lo: np.ndarray, hi: np.ndarray, area: shapely.Geometry) -> np.ndarray:
-    """True for agents whose rollout's bounding box (lo, hi: (k, 2)) misses `area`
-    entirely: their boxes then stay wholly outside it the whole time."""
-    return ~shapely.intersects(shapely.box(lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]), area)
+def _offroad(agents: AgentRollout, idcs: np.ndarray, area: shapely.Geometry) -> np.ndarray:
+    """True for agents (of `idcs`) whose boxes stay wholly outside `area` the whole time:
+    the convex hull of all their boxes misses it. Only run for agents with a TTC hit."""
+    corners = box_corners(agents.poses[idcs], agents.length[idcs, None],
+                          agents.width[idcs, None])  # (k, n_times, 4, 2)
+    hulls = shapely.convex_hull(shapely.multipoints(corners.reshape(len(idcs), -1, 2)))
+    return ~shapely.intersects(hulls, area)
 
 
 def _agent_bounds(agents: AgentRollout) -> tuple[np.ndarray, np.ndarray]:
@@ -154,7 +157,7 @@ def evaluate_triggers(ego: EgoRollout, agents: AgentRollout, config: RuleConfig,
         # TTC_t ignores agents that never touch the drivable area
         offroad = np.zeros(n_agents, dtype=bool)
         hit_agents = idcs[np.unique(ai[t_hit])]
-        offroad[hit_agents] = _offroad(a_lo[hit_agents], a_hi[hit_agents], area)
+        offroad[hit_agents] = _offroad(agents, hit_agents, area)
         t_hit &= ~offroad[idcs[ai]]
     # the smallest offset per (agent, step); where C_t holds TTC_t is 0, and C_t covers it
     np.minimum.at(ttc, (idcs[ai[t_hit]], ki[t_hit]), offsets[ji[t_hit]])

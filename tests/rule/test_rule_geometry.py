@@ -1,0 +1,62 @@
+"""The separating-axis box test against shapely, the reference for polygon overlap."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from services.rule_aeb.geometry import box_corners, boxes_overlap
+
+coord = st.floats(-6, 6, allow_nan=False)
+angle = st.floats(-4, 4, allow_nan=False)
+size = st.floats(0.2, 6, allow_nan=False)
+
+
+def _shapely(a: tuple, b: tuple) -> bool:
+    pa = shapely.polygons(box_corners(np.array(a[:3]), a[3], a[4]))
+    pb = shapely.polygons(box_corners(np.array(b[:3]), b[3], b[4]))
+    return bool(shapely.intersects(pa, pb))
+
+
+def _sat(a: tuple, b: tuple) -> bool:
+    return bool(boxes_overlap(np.array(a[:3]), a[3], a[4], np.array(b[:3]), b[3], b[4]))
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.tuples(coord, coord, angle, size, size), st.tuples(coord, coord, angle, size, size))
+def test_sat_agrees_with_shapely(a: tuple, b: tuple) -> None:
+    pa = shapely.polygons(box_corners(np.array(a[:3]), a[3], a[4]))
+    pb = shapely.polygons(box_corners(np.array(b[:3]), b[3], b[4]))
+    if shapely.distance(pa, pb) < 1e-6 and not shapely.intersects(pa, pb):
+        return  # a hair's breadth apart: either answer is within float noise
+    if shapely.intersects(pa, pb) and shapely.area(shapely.intersection(pa, pb)) < 1e-9 and \
+            shapely.distance(pa, pb) == 0 and not _sat(a, b):
+        return  # touching at one point, within float noise
+    assert _sat(a, b) == _shapely(a, b)
+
+
+def test_rotated_boxes_cases_worked_by_hand() -> None:
+    unit = (0.0, 0.0, 0.0, 2.0, 2.0)  # square [-1, 1]^2
+    # a square turned 45 deg reaches sqrt(2) along x: overlaps at 2.4, misses at 2.5
+    assert _sat(unit, (2.4, 0.0, math.pi / 4, 2.0, 2.0))
+    assert not _sat(unit, (2.5, 0.0, math.pi / 4, 2.0, 2.0))
+    # a long thin box crossing diagonally overlaps although its centre is outside
+    assert _sat(unit, (2.0, 2.0, math.pi / 4, 6.0, 0.2))
+    # the same box parallel to the diagonal but shifted off it does not
+    assert not _sat(unit, (2.0, -2.0 + 3.0, math.pi / 4, 1.0, 0.2))
+    # touching edges count as contact
+    assert _sat(unit, (2.0, 0.0, 0.0, 2.0, 2.0))
+    # heading pi is the same box
+    assert _sat(unit, (1.5, 0.0, math.pi, 1.2, 0.4)) == _sat(unit, (1.5, 0.0, 0.0, 1.2, 0.4))
+
+
+def test_broadcasting_over_leading_axes() -> None:
+    ego = np.array([0.0, 0.0, 0.0])
+    others = np.array([[[x, 0.0, 0.0] for x in (1.0, 2.4, 5.0)]] * 2)  # (2, 3, 3)
+    hit = boxes_overlap(ego, 4.0, 2.0, others, 1.0, 1.0)
+    assert hit.shape == (2, 3)
+    assert hit.tolist() == [[True, True, False]] * 2
