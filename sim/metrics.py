@@ -1,0 +1,173 @@
+"""Closed-loop metrics, pure and per term: Euro NCAP 2026 colours and points, the CARLA /
+Bench2Drive driving score, success, collisions, needless braking, warning time.
+
+`scenario_metrics(log)` turns one run into a flat dict (a row of report.json's
+`scenarios[]`); `summarize(rows)` recomputes every total from such rows only, so a report's
+summary can be checked against its own scenario rows.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from typing import Any
+
+__all__ = ["NCAP_POINTS", "PENALTIES", "driving_score", "emergency_onsets", "ncap_colour",
+           "route_completion", "scenario_metrics", "summarize"]
+
+# Euro NCAP 2026 (euroncap-rating-2026): points per colour
+NCAP_POINTS = {"green": 1.0, "yellow": 0.75, "orange": 0.5, "brown": 0.25, "red": 0.0}
+# CARLA leaderboard / Bench2Drive infraction penalties (multiplicative)
+PENALTIES = {"collision_pedestrian": 0.50, "collision_vehicle": 0.60,
+             "collision_static": 0.65, "red_light": 0.70, "stop_sign": 0.80}
+COMPLETING_ENDS = ("route_completed", "stopped", "protocol_end")
+
+
+def ncap_colour(test_speed_kmh: float, relative_impact_kmh: float | None) -> str:
+    """Euro NCAP 2026 colour from the VUT test speed and the relative impact speed.
+
+    <= 20 km/h: green only without impact; 30: green 0, brown <= 10; 40: green 0,
+    orange <= 10, brown <= 20; >= 50: green 0, yellow <= 10, orange <= 20, brown <= 30;
+    red otherwise. Speeds between the anchors take the next anchor's bands.
+    """
+    rel = 0.0 if relative_impact_kmh is None else max(0.0, relative_impact_kmh)
+    if rel == 0.0:
+        return "green"
+    if test_speed_kmh <= 20:
+        bands: tuple[tuple[float, str], ...] = ()
+    elif test_speed_kmh <= 30:
+        bands = ((10, "brown"),)
+    elif test_speed_kmh <= 40:
+        bands = ((10, "orange"), (20, "brown"))
+    else:
+        bands = ((10, "yellow"), (20, "orange"), (30, "brown"))
+    for limit, colour in bands:
+        if rel <= limit:
+            return colour
+    return "red"
+
+
+def collision_penalty_key(category: str | None) -> str | None:
+    """CARLA counts bicycles as vehicles; parked cars are vehicles, `static` is an object."""
+    if category is None:
+        return None
+    return {"pedestrian": "collision_pedestrian", "static": "collision_static"}.get(
+        category, "collision_vehicle")
+
+
+def driving_score(route_completion: float, infractions: list[str]) -> tuple[float, float]:
+    """(driving score, penalty product) = route completion x product of penalties."""
+    penalty = 1.0
+    for name in infractions:
+        penalty *= PENALTIES[name]
+    return route_completion * penalty, penalty
+
+
+def route_completion(end_reason: str, progress: float, route_length: float) -> float:
+    """1 when the route (or the protocol's test) ended normally, else progress / length."""
+    if end_reason in COMPLETING_ENDS:
+        return 1.0
+    return max(0.0, min(1.0, progress / route_length))
+
+
+def emergency_onsets(actions: list[str]) -> list[int]:
+    """Indices where the action becomes emergency_braking."""
+    return [i for i, a in enumerate(actions)
+            if a == "emergency_braking" and (i == 0 or actions[i - 1] != "emergency_braking")]
+
+
+def scenario_metrics(log) -> dict[str, Any]:
+    """One run (a `sim.runner.ScenarioLog`) as a flat row."""
+    sc = log.scenario
+    col = log.collision
+    decisions = log.decisions
+    actions = [d.action for d in decisions]
+    onsets = emergency_onsets(actions)
+    needless = [i for i in onsets if decisions[i].gt_ttc is None]
+    alert_idcs = [i for i, a in enumerate(actions) if a != "normal"]
+    first_alert = decisions[alert_idcs[0]] if alert_idcs else None
+    infractions = []
+    if col is not None:
+        infractions.append(collision_penalty_key(col.category))
+    if log.red_light_violation:
+        infractions.append("red_light")
+    rc = route_completion(log.end_reason, log.progress, log.route_length)
+    ds, penalty = driving_score(rc, infractions)
+    impact = col.ego_speed * 3.6 if col else 0.0
+    rel = col.relative_speed * 3.6 if col else 0.0
+    colour = ncap_colour(sc.ego_speed_kmh, rel if col else None) if sc.suite == "ncap" else None
+    return {
+        "name": sc.name, "suite": sc.suite, "family": sc.family, "seed": sc.seed,
+        "test_speed_kmh": sc.ego_speed_kmh, "params": dict(sc.params), "hazard": sc.hazard,
+        "config": log.config_name,
+        "collided": col is not None,
+        "collision_with": (f"{col.label} ({col.category}, {col.actor_id})" if col else None),
+        "collision_category": col.category if col else None,
+        "collision_time_s": round(col.t, 3) if col else None,
+        "impact_speed_kmh": round(impact, 2),
+        "relative_impact_speed_kmh": round(rel, 2),
+        "ncap_colour": colour,
+        "ncap_points": NCAP_POINTS[colour] if colour else None,
+        "end_reason": log.end_reason,
+        "route_completion": round(rc, 4),
+        "infractions": infractions,
+        "penalty": round(penalty, 4),
+        "driving_score": round(100.0 * ds, 2),
+        "success": rc >= 1.0 and not infractions,
+        "emergency_brakes": len(onsets),
+        "needless_brakes": len(needless),
+        "first_alert_s": round(first_alert.t, 3) if first_alert else None,
+        "first_alert_action": first_alert.action if first_alert else None,
+        "first_alert_gt_ttc_s": (round(first_alert.gt_ttc, 2)
+                                 if first_alert and first_alert.gt_ttc is not None else None),
+        "warning_time_before_impact_s": (round(col.t - first_alert.t, 3)
+                                         if col and first_alert and first_alert.t <= col.t
+                                         else None),
+        "decisions": len(decisions),
+        "decisions_by_action": dict(Counter(actions)),
+        "decisions_by_source": dict(Counter(d.source for d in decisions)),
+        "fallbacks": dict(Counter(d.fallback_reason for d in decisions if d.fallback_reason)),
+        "blind_spot": sc.blind_spot,
+        "wall_s": round(log.wall_s, 3),
+    }
+
+
+def _rate(rows: list[dict], key: str) -> float:
+    return round(sum(1 for r in rows if r[key]) / len(rows), 4) if rows else 0.0
+
+
+def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Totals from scenario rows only (report.json's `summary`)."""
+    n = len(rows)
+    collided = [r for r in rows if r["collided"]]
+    ncap = [r for r in rows if r["ncap_points"] is not None]
+    by_source: Counter[str] = Counter()
+    by_action: Counter[str] = Counter()
+    for r in rows:
+        by_source.update(r["decisions_by_source"])
+        by_action.update(r["decisions_by_action"])
+    warn = [r["warning_time_before_impact_s"] for r in collided
+            if r["warning_time_before_impact_s"] is not None]
+    return {
+        "scenarios": n,
+        "collisions": len(collided),
+        "collision_rate": _rate(rows, "collided"),
+        "success_rate": _rate(rows, "success"),
+        "driving_score": round(sum(r["driving_score"] for r in rows) / n, 2) if n else 0.0,
+        "route_completion": round(sum(r["route_completion"] for r in rows) / n, 4) if n else 0.0,
+        "needless_brakes": sum(r["needless_brakes"] for r in rows),
+        "needless_brakes_hazard_free": sum(r["needless_brakes"] for r in rows
+                                           if not r["hazard"]),
+        "emergency_brakes": sum(r["emergency_brakes"] for r in rows),
+        "mean_impact_speed_kmh": (round(sum(r["impact_speed_kmh"] for r in collided)
+                                        / len(collided), 2) if collided else 0.0),
+        "mean_relative_impact_speed_kmh": (
+            round(sum(r["relative_impact_speed_kmh"] for r in collided) / len(collided), 2)
+            if collided else 0.0),
+        "ncap_points": round(sum(r["ncap_points"] for r in ncap), 2),
+        "ncap_max_points": float(len(ncap)),
+        "ncap_colours": dict(Counter(r["ncap_colour"] for r in ncap)),
+        "mean_warning_time_before_impact_s": (round(sum(warn) / len(warn), 3) if warn
+                                              else None),
+        "decisions_by_source": dict(by_source),
+        "decisions_by_action": dict(by_action),
+    }
