@@ -1,5 +1,7 @@
-"""Seeded synthetic scenes for benchmarks and property tests: an ego on a straight road at
-speed with `n_agents` vehicles, pedestrians and cyclists scattered ahead and beside it."""
+"""Seeded synthetic road scenes for benchmarks: a five-lane road with traffic both ways,
+parked cars, cyclists near the kerb and pedestrians on the sidewalks; the ego at 12 m/s in
+the middle lane behind a slower lead. Half of the agents carry a 6-point prediction (as a
+VAD / UniAD motion head would give), the others move by the kinematic model."""
 
 from __future__ import annotations
 
@@ -7,29 +9,47 @@ import numpy as np
 
 from proto import Agent, Ego, PlanPoint, PredictedPose, Scene
 
-CATEGORIES = ("vehicle", "vehicle", "pedestrian", "cyclist", "static")
+__all__ = ["road_scene"]
+
+LANES_Y = (-7.0, -3.5, 0.0, 3.5, 7.0)  # [m] lane centres; y > 0 carries oncoming traffic
+SIDEWALK_Y = 10.5  # [m]
 
 
-def random_scene(n_agents: int, seed: int = 0, with_predictions: bool = True,
-                 ego_speed: float = 12.0) -> Scene:
+def _agent(i: int, rng: np.random.Generator) -> Agent:
+    kind = ("vehicle", "vehicle", "vehicle", "pedestrian", "cyclist", "static")[i % 6]
+    x = float(rng.uniform(-60.0, 150.0))
+    if kind == "vehicle":
+        lane = LANES_Y[int(rng.integers(len(LANES_Y)))]
+        heading = np.pi if lane > 0 else 0.0
+        y, speed, size = lane + float(rng.normal(0, 0.2)), float(rng.uniform(5, 15)), (4.6, 1.9)
+    elif kind == "pedestrian":
+        y = float(rng.choice([-1, 1]) * SIDEWALK_Y + rng.normal(0, 0.5))
+        heading, speed, size = float(rng.choice([0.0, np.pi])), float(rng.uniform(0.5, 2)), (
+            0.6, 0.6)
+    elif kind == "cyclist":
+        y, heading, speed, size = -8.6 + float(rng.normal(0, 0.2)), 0.0, float(
+            rng.uniform(3, 7)), (1.8, 0.7)
+    else:
+        y, heading, speed, size = float(rng.choice([-1, 1]) * 9.0), 0.0, 0.0, (4.5, 1.8)
+    heading += float(rng.normal(0, 0.03))
+    prediction = None
+    if i % 2 == 0:
+        prediction = [PredictedPose(t=0.5 * k, x=x + speed * 0.5 * k * np.cos(heading),
+                                    y=y + speed * 0.5 * k * np.sin(heading), heading=heading)
+                      for k in range(1, 7)]
+    return Agent(id=f"{kind}-{i}", category=kind, x=x, y=y, heading=heading, speed=speed,
+                 length=size[0], width=size[1], prediction=prediction)
+
+
+def road_scene(n_agents: int, seed: int = 0, ego_speed: float = 12.0) -> Scene:
+    """A reproducible scene with `n_agents` agents (the first one the lead vehicle)."""
     rng = np.random.default_rng(seed)
-    plan = [PlanPoint(t=0.5 * (k + 1), x=ego_speed * 0.5 * (k + 1), y=0.0) for k in range(6)]
-    agents = []
-    for i in range(n_agents):
-        category = CATEGORIES[i % len(CATEGORIES)]
-        size = {"vehicle": (4.5, 1.8), "pedestrian": (0.6, 0.6), "cyclist": (1.8, 0.6),
-                "static": (1.0, 1.0)}[category]
-        x, y = float(rng.uniform(-30, 120)), float(rng.uniform(-12, 12))
-        heading = float(rng.uniform(-np.pi, np.pi))
-        speed = 0.0 if category == "static" else float(rng.uniform(0, 15 if category == "vehicle"
-                                                                     else 3))
-        prediction = None
-        if with_predictions and i % 2 == 0:
-            prediction = [PredictedPose(t=0.5 * (k + 1),
-                                        x=x + speed * 0.5 * (k + 1) * np.cos(heading),
-                                        y=y + speed * 0.5 * (k + 1) * np.sin(heading),
-                                        heading=heading) for k in range(6)]
-        agents.append(Agent(id=f"a{i}", category=category, x=x, y=y, heading=heading,
-                            speed=speed, length=size[0], width=size[1], prediction=prediction))
-    return Scene(ego=Ego(speed=ego_speed), agents=agents, plan=plan,
-                 drivable_area=[[[-50.0, -7.0], [200.0, -7.0], [200.0, 7.0], [-50.0, 7.0]]])
+    agents = [Agent(id="lead", category="vehicle", x=30.0, y=0.0, heading=0.0, speed=10.0,
+                    length=4.6, width=1.9)] if n_agents else []
+    agents += [_agent(i, rng) for i in range(1, n_agents)]
+    # keep the ego's own spot clear
+    agents = [a for a in agents if not (abs(a.x) < 8 and abs(a.y) < 2.5)]
+    plan = [PlanPoint(t=0.5 * k, x=ego_speed * 0.5 * k, y=0.0) for k in range(1, 7)]
+    road = [[[-80.0, -12.0], [200.0, -12.0], [200.0, 12.0], [-80.0, 12.0]]]
+    return Scene(ego=Ego(speed=ego_speed, length=4.9, width=1.9, wheelbase=2.9),
+                 agents=agents, plan=plan, drivable_area=road)

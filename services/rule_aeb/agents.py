@@ -9,6 +9,9 @@ constant yaw rate, integrated at each step's midpoint.
 
 from __future__ import annotations
 
+import itertools
+import operator
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,32 +49,46 @@ def _kinematic(state: np.ndarray, times: np.ndarray) -> np.ndarray:
     return poses
 
 
+def _interpolate(knot_t: np.ndarray, knots: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """Agents sharing knot times (m,) with knots (n, m, 3) -> poses (n, n_times, 3)."""
+    seg = np.clip(np.searchsorted(knot_t, times, side="right") - 1, 0, len(knot_t) - 2)
+    t0, t1 = knot_t[seg], knot_t[seg + 1]  # (n_times,)
+    w = (times - t0) / (t1 - t0)  # > 1 past the last knot: extrapolate
+    p0, p1 = knots[:, seg], knots[:, seg + 1]  # (n, n_times, 3)
+    poses = p0 + w[None, :, None] * (p1 - p0)
+    poses[..., 2] = p0[..., 2] + np.minimum(w, 1.0)[None, :] * (p1[..., 2] - p0[..., 2])
+    return poses
+
+
+_POSE = operator.attrgetter("x", "y", "heading")
+_T = operator.attrgetter("t")
+
+
+def _poses_of(items: Iterable[object]) -> np.ndarray:
+    """(x, y, heading) of model objects -> (n, 3); attrgetter + fromiter is the fastest."""
+    return np.fromiter(itertools.chain.from_iterable(map(_POSE, items)), float).reshape(-1, 3)
+
+
 def _predicted(agents: list[Agent], times: np.ndarray) -> np.ndarray:
-    """Interpolate predictions (with the current pose at t = 0) -> poses (n, n_times, 3)."""
-    n = len(agents)
-    count = np.array([1 + len(a.prediction or ()) for a in agents])  # knots per agent
-    m = int(count.max())
-    # packing from the models is per agent by necessity; everything after it is batched
-    flat = np.array([(a.x, a.y, a.heading, 0.0) for a in agents] +
-                    [(p.x, p.y, p.heading, p.t) for a in agents for p in a.prediction or ()])
-    rows = np.concatenate([np.arange(n), np.repeat(np.arange(n), count - 1)])
-    n_pred = count - 1
-    first = np.repeat(np.cumsum(n_pred) - n_pred, n_pred)  # each agent's first flat index
-    cols = np.concatenate([np.zeros(n, dtype=int), np.arange(n_pred.sum()) - first + 1])
-    knot_t = np.full((n, m), np.inf)
-    knots = np.zeros((n, m, 3))
-    knot_t[rows, cols] = flat[:, 3]
-    knots[rows, cols] = flat[:, :3]
-    knots[..., 2] = np.unwrap(knots[..., 2], axis=1)  # padding is 0: harmless, never read
-    # segment index per (agent, time): the last knot at or before t, kept off the final knot
-    seg = np.sum(knot_t[:, :, None] <= times[None, None, :], axis=1) - 1  # (n, n_times)
-    seg = np.clip(seg, 0, count[:, None] - 2)
-    r = np.arange(n)[:, None]
-    t0, t1 = knot_t[r, seg], knot_t[r, seg + 1]
-    p0, p1 = knots[r, seg], knots[r, seg + 1]  # (n, n_times, 3)
-    w = ((times[None, :] - t0) / (t1 - t0))[..., None]  # > 1 past the last knot: extrapolate
-    poses = p0 + w * (p1 - p0)
-    poses[..., 2] = p0[..., 2] + np.minimum(w[..., 0], 1.0) * (p1[..., 2] - p0[..., 2])
+    """Interpolate predictions (with the current pose at t = 0) -> poses (n, n_times, 3).
+
+    Agents are batched by their prediction's time stamps: a motion head gives every agent
+    the same ones (VAD / UniAD: 6 at 0.5 s), so there is usually a single batch.
+    """
+    poses = np.empty((len(agents), len(times), 3))
+    groups: dict[tuple[float, ...], list[int]] = {}
+    for i, agent in enumerate(agents):
+        groups.setdefault(tuple(map(_T, agent.prediction or ())), []).append(i)
+    for stamps, members in groups.items():
+        group = [agents[i] for i in members]
+        knots = np.empty((len(members), 1 + len(stamps), 3))
+        knots[:, 0] = _poses_of(group)
+        knots[:, 1:] = _poses_of(itertools.chain.from_iterable(
+            a.prediction or () for a in group)).reshape(len(members), len(stamps), 3)
+        turn = np.diff(knots[..., 2], axis=1)  # unwrap: each turn taken the short way
+        knots[:, 1:, 2] = knots[:, :1, 2] + np.cumsum((turn + np.pi) % (2 * np.pi) - np.pi,
+                                                      axis=1)
+        poses[members] = _interpolate(np.array((0.0, *stamps)), knots, times)
     return poses
 
 
@@ -81,8 +98,9 @@ def rollout_agents(agents: list[Agent], times: np.ndarray) -> AgentRollout:
     if n == 0:
         return AgentRollout(poses=np.zeros((0, len(times), 3)), length=np.zeros(0),
                             width=np.zeros(0))
-    state = np.array([(a.x, a.y, a.heading, a.speed, a.acceleration, a.yaw_rate, a.length,
-                       a.width, a.prediction is not None) for a in agents])  # (n, 9)
+    state = np.fromiter(itertools.chain.from_iterable(
+        (a.x, a.y, a.heading, a.speed, a.acceleration, a.yaw_rate, a.length, a.width,
+         a.prediction is not None) for a in agents), float, count=9 * n).reshape(n, 9)
     has_pred = state[:, 8] > 0
     poses = np.empty((n, len(times), 3))
     if not has_pred.all():

@@ -80,10 +80,11 @@ def _off_area(ego: EgoRollout, area: shapely.Geometry | None) -> np.ndarray:
     """Steps whose ego footprint is not covered by the drivable area."""
     if area is None:
         return np.zeros(len(ego.times), dtype=bool)
-    corners = box_corners(ego.poses, ego.length, ego.width)  # (n_steps, 4, 2)
-    lo, hi = corners.min(axis=(0, 1)), corners.max(axis=(0, 1))
+    reach = 0.5 * math.hypot(ego.length, ego.width)
+    lo, hi = ego.poses[:, :2].min(axis=0) - reach, ego.poses[:, :2].max(axis=0) + reach
     if shapely.covered_by(shapely.box(lo[0], lo[1], hi[0], hi[1]), area):
         return np.zeros(len(ego.times), dtype=bool)  # the whole swept box is on the road
+    corners = box_corners(ego.poses, ego.length, ego.width)  # (n_steps, 4, 2)
     return ~shapely.covered_by(shapely.polygons(corners), area)
 
 
@@ -99,8 +100,9 @@ def _offroad(agents: AgentRollout, idcs: np.ndarray, area: shapely.Geometry) -> 
 def _agent_bounds(agents: AgentRollout) -> tuple[np.ndarray, np.ndarray]:
     """Bounding box (lo, hi: (n_agents, 2)) of each agent's boxes over its whole rollout."""
     reach = 0.5 * np.hypot(agents.length, agents.width)[:, None]
-    xy = agents.poses[..., :2]
-    return xy.min(axis=1) - reach, xy.max(axis=1) + reach
+    # (n_agents, 2, n_times): reducing along a contiguous last axis is ~5x faster here
+    xy = np.ascontiguousarray(agents.poses[..., :2].transpose(0, 2, 1))
+    return xy.min(axis=2) - reach, xy.max(axis=2) + reach
 
 
 def evaluate_triggers(ego: EgoRollout, agents: AgentRollout, config: RuleConfig,

@@ -1,50 +1,5 @@
-"""Start `dual-aeb serve ...` as a real process on a free port and wait until it answers."""
+"""Live servers for the HTTP tests: the benchmarks' helper, one copy for both."""
 
-from __future__ import annotations
+from bench.live import free_port, serve
 
-import contextlib
-import os
-import socket
-import subprocess
-import sys
-import time
-from collections.abc import Iterator
-
-import httpx
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-@contextlib.contextmanager
-def serve(*argv: str, ready_path: str = "/readyz", timeout_s: float = 30.0) -> Iterator[str]:
-    port = free_port()
-    cmd = [sys.executable, "-m", "cli.main", "serve", *argv, "--host", "127.0.0.1",
-           "--port", str(port)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + timeout_s
-        while True:
-            if proc.poll() is not None:
-                raise RuntimeError(f"server exited: {proc.stderr.read().decode()[-2000:]}")
-            try:
-                if httpx.get(url + ready_path, timeout=1.0).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError("server did not become ready")
-            time.sleep(0.1)
-        yield url
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-        proc.stderr.close()
+__all__ = ["free_port", "serve"]
