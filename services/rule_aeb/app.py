@@ -12,7 +12,7 @@ from fastapi import FastAPI, Request
 from fastapi.responses import Response
 from prometheus_client import CollectorRegistry, Counter, Histogram
 
-from proto import Action, RuleDecision, Scene
+from proto import Action, Agent, Ego, PlanPoint, PredictedPose, RuleDecision, Scene
 from services.common import install_common, parse_body
 from services.common.openapi import body_schema
 
@@ -22,6 +22,16 @@ from .settings import RuleServiceSettings
 __all__ = ["create_app"]
 
 _LATENCY_BUCKETS = (5e-5, 1e-4, 2e-4, 3e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2, 5e-2, 0.1, 1.0)
+
+
+def _warm_up(settings: RuleServiceSettings) -> None:
+    """One assessment before serving, so the first client does not pay numpy's first calls."""
+    agent = Agent(id="warm-up", category="vehicle", x=12.0, y=0.0, heading=0.0, length=4.5,
+                  width=1.8, prediction=[PredictedPose(t=1.0, x=12.0, y=0.0, heading=0.0)])
+    scene = Scene(ego=Ego(speed=10.0), agents=[agent, agent.model_copy(update={
+        "id": "warm-up-2", "prediction": None})], plan=[PlanPoint(t=1.0, x=10.0, y=0.0)],
+        drivable_area=[[[-20.0, -5.0], [50.0, -5.0], [50.0, 5.0], [-20.0, 5.0]]])
+    assess(scene, settings.core)
 
 
 def create_app(settings: RuleServiceSettings | None = None) -> FastAPI:
@@ -37,6 +47,7 @@ def create_app(settings: RuleServiceSettings | None = None) -> FastAPI:
     for action in Action:
         decisions.labels(action.value)
 
+    _warm_up(settings)
     app = FastAPI(title="Dual-AEB rule service", version="0.1.0",
                   description="Rule-based AEB (the quick path): Algorithm 1 of Dual-AEB.")
     install_common(app, registry=registry, ready=lambda: True)

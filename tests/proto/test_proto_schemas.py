@@ -1,0 +1,81 @@
+"""The committed JSON Schemas match the models, and the models validate as the contract says."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from pydantic import ValidationError
+
+from proto import DecideRequest, InferRequest, Limits, Scene
+from proto.export import MESSAGES, SCHEMA_DIR, render
+
+
+@pytest.mark.parametrize("name", sorted(MESSAGES))
+def test_committed_schema_matches_the_model(name: str) -> None:
+    path = SCHEMA_DIR / f"{name}.json"
+    assert path.exists(), f"missing {path}; run `python -m proto.export`"
+    assert path.read_text() == render(MESSAGES[name]), (
+        f"{path.name} drifted from its model; run `python -m proto.export`")
+
+
+def test_schema_check_fails_on_drift(tmp_path, monkeypatch) -> None:
+    import proto.export as export
+
+    for name in MESSAGES:
+        (tmp_path / f"{name}.json").write_text(render(MESSAGES[name]))
+    monkeypatch.setattr(export, "SCHEMA_DIR", tmp_path)
+    assert export.main(["--check"]) == 0
+    (tmp_path / "scene.json").write_text("{}\n")
+    assert export.main(["--check"]) == 1
+
+
+BASE = {"ego": {"speed": 5.0}, "plan": [{"t": 0.5, "x": 2.5, "y": 0.0}]}
+
+
+def _errors(body: dict, **context: object) -> list[tuple]:
+    with pytest.raises(ValidationError) as info:
+        Scene.model_validate_json(json.dumps(body), context=context or None)
+    return [e["loc"] for e in info.value.errors()]
+
+
+def test_caps_come_from_the_validation_context() -> None:
+    agent = {"id": "a", "category": "static", "x": 1, "y": 1, "heading": 0, "length": 1,
+             "width": 1}
+    body = dict(BASE, agents=[dict(agent, id=f"a{i}") for i in range(3)])
+    Scene.model_validate_json(json.dumps(body))  # default caps allow it
+    assert ("agents",) in _errors(body, limits=Limits(max_agents=2))
+    body = dict(BASE, plan=[{"t": 0.1 * (i + 1), "x": i, "y": 0} for i in range(5)])
+    assert ("plan",) in _errors(body, limits=Limits(max_plan_points=4))
+    body = dict(BASE, drivable_area=[[[0, 0], [1, 0], [1, 1], [0, 1]]])
+    assert ("drivable_area",) in _errors(body, limits=Limits(max_polygon_vertices=3))
+
+
+def test_plan_and_prediction_times_strictly_increase() -> None:
+    assert ("plan",) in _errors(dict(BASE, plan=[{"t": 1, "x": 0, "y": 0},
+                                                {"t": 1, "x": 1, "y": 0}]))
+    agent = {"id": "a", "category": "vehicle", "x": 1, "y": 1, "heading": 0, "length": 4,
+             "width": 2, "prediction": [{"t": 1, "x": 0, "y": 0, "heading": 0},
+                                        {"t": 0.5, "x": 0, "y": 0, "heading": 0}]}
+    assert ("agents", 0, "prediction") in _errors(dict(BASE, agents=[agent]))
+
+
+def test_wheelbase_must_fit_the_car_and_json_nan_is_refused() -> None:
+    assert ("ego",) in _errors({"ego": {"speed": 1, "length": 3, "wheelbase": 3.5},
+                                "plan": BASE["plan"]})
+    with pytest.raises(ValidationError):
+        Scene.model_validate_json('{"ego": {"speed": NaN}, "plan": [{"t": 1, "x": 0, "y": 0}]}')
+
+
+def test_mllm_and_gateway_requests_cap_frames() -> None:
+    frames = ["aGVsbG8="] * 3
+    InferRequest(stream_id="s", frames=frames)
+    with pytest.raises(ValidationError):
+        InferRequest.model_validate({"stream_id": "s", "frames": frames},
+                                    context={"limits": Limits(max_frames=2)})
+    with pytest.raises(ValidationError):
+        InferRequest.model_validate({"stream_id": "s", "frames": frames, "mode": "fast"})
+    with pytest.raises(ValidationError):
+        DecideRequest.model_validate({"stream_id": "s", "timestamp": 1.0, "scene": BASE,
+                                      "frame": "x" * 20},
+                                     context={"limits": Limits(max_frame_bytes=10)})
