@@ -77,13 +77,14 @@ class HttpDecider:
 
     def __init__(self, gateway_url: str, *, with_frames: bool, name: str,
                  budget_ms: float | None = None, timeout_s: float = 10.0,
-                 transport=None) -> None:
+                 client=None) -> None:
+        """`client`: an httpx.Client-like object to use instead (e.g. a test client)."""
         import httpx
         self.name = name
         self._with_frames = with_frames
         self._budget_ms = budget_ms
-        self._client = httpx.Client(base_url=gateway_url.rstrip("/"), timeout=timeout_s,
-                                    transport=transport)
+        self._client = client if client is not None else httpx.Client(
+            base_url=gateway_url.rstrip("/"), timeout=timeout_s)
 
     def wants_frame(self, t: float) -> bool:
         return self._with_frames

@@ -68,7 +68,8 @@ def _ccrb(sc: Scenario) -> Setup:
     tgt = vehicle("target", EGO_FRONT + gap + 2.25, 0.0, v, width=TARGET_WIDTH, color="white",
                   behaviour=ScriptedSpeed((ev,)))
     # the test holds the headway: the planner's time gap is set so that it is its equilibrium
-    return Setup(Road(), [tgt], BicycleState(speed=v), v, route_length=v * 6.0 + 20.0,
+    stop_x = EGO_FRONT + gap + v * ev.t + v * v / (2 * sc.params["decel"])  # target stops here
+    return Setup(Road(), [tgt], BicycleState(speed=v), v, route_length=stop_x + 20.0,
                  time_limit=12.0, time_headway=max(0.5, (gap - 2.0) / v),
                  done=_target_stopped)
 
