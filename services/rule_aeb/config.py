@@ -35,7 +35,8 @@ class RuleConfig(BaseModel):
     lookahead_time: float = Field(0.8, gt=0,
                                   description="[s] pure-pursuit lookahead = speed x this")
     min_lookahead: float = Field(3.0, gt=0, description="[m] pure-pursuit lookahead floor")
-    speed_gain: float = Field(2.0, gt=0, description="[1/s] speed-tracking gain")
+    speed_gain: float = Field(2.0, gt=0, description="[rad/s] natural frequency w of the "
+                              "critically damped speed tracking a = a_ref + 2w dv + w^2 ds")
 
     # triggers (Algorithm 1)
     ttc_threshold: float = Field(0.95, gt=0,

@@ -30,9 +30,6 @@ from .config import RuleConfig
 
 __all__ = ["EgoRollout", "rollout_ego"]
 
-_TRACK_OMEGA = 2.0  # [rad/s] natural frequency of the speed-tracking law
-
-
 @dataclass(frozen=True)
 class EgoRollout:
     poses: np.ndarray  # (n_steps + 1, 3) box-centre x, y, heading at t = 0, dt, ..., horizon
@@ -164,8 +161,9 @@ def rollout_ego(scene: Scene, config: RuleConfig) -> EgoRollout:
     steer = steer_command(v, s)  # assume the ego is already following its plan
     out = [(ego.x, ego.y, ego.heading, v)]
     max_dsteer = config.max_steer_rate * dt
+    omega = config.speed_gain
     for k in range(n):
-        a = a_ref[k] + 2 * _TRACK_OMEGA * (v_ref[k] - v) + _TRACK_OMEGA**2 * (s_ref[k] - s)
+        a = a_ref[k] + 2 * omega * (v_ref[k] - v) + omega * omega * (s_ref[k] - s)
         a = max(-config.max_decel, min(config.max_accel, a))
         if v + a * dt < 0.0:  # stop within the step instead of reversing
             ds = v * v / (2 * -a) if a < 0 else 0.0
