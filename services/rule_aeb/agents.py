@@ -61,6 +61,8 @@ def _interpolate(knot_t: np.ndarray, knots: np.ndarray, times: np.ndarray) -> np
 
 
 _POSE = operator.attrgetter("x", "y", "heading")
+_STATE = operator.attrgetter("x", "y", "heading", "speed", "acceleration", "yaw_rate", "length",
+                             "width")
 _T = operator.attrgetter("t")
 
 
@@ -69,8 +71,9 @@ def _poses_of(items: Iterable[object]) -> np.ndarray:
     return np.fromiter(itertools.chain.from_iterable(map(_POSE, items)), float).reshape(-1, 3)
 
 
-def _predicted(agents: list[Agent], times: np.ndarray) -> np.ndarray:
-    """Interpolate predictions (with the current pose at t = 0) -> poses (n, n_times, 3).
+def _predicted(agents: list[Agent], now: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """Interpolate predictions from the current poses `now` (n, 3) at t = 0 -> poses
+    (n, n_times, 3).
 
     Agents are batched by their prediction's time stamps: a motion head gives every agent
     the same ones (VAD / UniAD: 6 at 0.5 s), so there is usually a single batch.
@@ -82,7 +85,7 @@ def _predicted(agents: list[Agent], times: np.ndarray) -> np.ndarray:
     for stamps, members in groups.items():
         group = [agents[i] for i in members]
         knots = np.empty((len(members), 1 + len(stamps), 3))
-        knots[:, 0] = _poses_of(group)
+        knots[:, 0] = now[members]
         knots[:, 1:] = _poses_of(itertools.chain.from_iterable(
             a.prediction or () for a in group)).reshape(len(members), len(stamps), 3)
         turn = np.diff(knots[..., 2], axis=1)  # unwrap: each turn taken the short way
@@ -98,13 +101,13 @@ def rollout_agents(agents: list[Agent], times: np.ndarray) -> AgentRollout:
     if n == 0:
         return AgentRollout(poses=np.zeros((0, len(times), 3)), length=np.zeros(0),
                             width=np.zeros(0))
-    state = np.fromiter(itertools.chain.from_iterable(
-        (a.x, a.y, a.heading, a.speed, a.acceleration, a.yaw_rate, a.length, a.width,
-         a.prediction is not None) for a in agents), float, count=9 * n).reshape(n, 9)
-    has_pred = state[:, 8] > 0
+    state = np.fromiter(itertools.chain.from_iterable(map(_STATE, agents)), float,
+                        count=8 * n).reshape(n, 8)
+    has_pred = np.array([a.prediction is not None for a in agents])
     poses = np.empty((n, len(times), 3))
     if not has_pred.all():
         poses[~has_pred] = _kinematic(state[~has_pred, :6], times)
     if has_pred.any():
-        poses[has_pred] = _predicted([a for a in agents if a.prediction is not None], times)
+        poses[has_pred] = _predicted([a for a in agents if a.prediction is not None],
+                                     state[has_pred, :3], times)
     return AgentRollout(poses=poses, length=state[:, 6], width=state[:, 7])

@@ -131,13 +131,14 @@ def evaluate_triggers(ego: EgoRollout, agents: AgentRollout, config: RuleConfig,
     valid[:, 1:] = moving[:, None]
 
     ego_radius = 0.5 * math.hypot(ego.length, ego.width)
-    swept = proj[valid][:, :2]
+    # the swept region's bounds: projections are straight, so their far ends suffice
+    swept = np.concatenate([ego.poses[:, :2], proj[moving, -1, :2]])
     a_lo, a_hi = _agent_bounds(agents)
     relevant = np.all((a_lo <= swept.max(axis=0) + ego_radius)
                       & (a_hi >= swept.min(axis=0) - ego_radius), axis=1)
-    relevant &= ~_from_behind(ego.poses[0], agents.poses[:, 0, :2],
-                              math.radians(config.rear_angle_deg))
     idcs = np.nonzero(relevant)[0]  # (m,) agents that may matter
+    idcs = idcs[~_from_behind(ego.poses[0], agents.poses[idcs, 0, :2],
+                              math.radians(config.rear_angle_deg))]
     if len(idcs) == 0:
         return Triggers(collision, ttc, contact_time, off_area)
     length, width = agents.length[idcs], agents.width[idcs]
@@ -151,6 +152,8 @@ def evaluate_triggers(ego: EgoRollout, agents: AgentRollout, config: RuleConfig,
     ai, ki, ji = np.nonzero(cand)
     hit = boxes_overlap(proj[ki, ji], ego.length, ego.width, future[ai, ki, ji],
                         length[ai], width[ai])
+    if not hit.any():
+        return Triggers(collision, ttc, contact_time, off_area)
     at_once = ji == 0
     c_hit = hit & at_once
     collision[idcs[ai[c_hit]], ki[c_hit]] = True
