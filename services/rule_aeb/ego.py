@@ -76,7 +76,8 @@ def _planned_path(scene: Scene, half_wheelbase: float) -> tuple[list[float], lis
     # tangent heading at each point: the ego's own, then each arriving segment's (or the
     # previous heading where the plan stands still)
     heading = ego.heading
-    xs, ys = [cx[0] - half_wheelbase * math.cos(heading)], [cy[0] - half_wheelbase * math.sin(heading)]
+    xs = [cx[0] - half_wheelbase * math.cos(heading)]
+    ys = [cy[0] - half_wheelbase * math.sin(heading)]
     for i in range(1, len(cx)):
         dx, dy = cx[i] - cx[i - 1], cy[i] - cy[i - 1]
         if dx * dx + dy * dy > 1e-12:
