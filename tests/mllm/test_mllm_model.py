@@ -11,13 +11,13 @@ from conftest import make_frames
 
 from proto import Action, Mode
 from services.mllm_aeb.frames import decode_frames
+from services.mllm_aeb.hub import HUB_FILES, REFERENCE_DIR, write_hub_layout
 from services.mllm_aeb.jobs import Job
 from services.mllm_aeb.model import HEAD_FILE, DualAEBModel
 from services.mllm_aeb.runner import ModelRunner
 from services.mllm_aeb.tiny import build_tiny
 
-REFERENCE = (Path(__file__).parents[2] / "services/mllm_aeb/reference"
-             / "llava-onevision-qwen2-0.5b-ov-hf")
+REFERENCE = REFERENCE_DIR
 
 
 def _hashes(d: Path) -> dict[str, str]:
@@ -94,13 +94,6 @@ def test_save_load_answers_identically(tiny_model, tiny_runner, tmp_path):
 
 # ---- the hub's layout ------------------------------------------------------------------
 
-HUB_FILES = ("added_tokens.json", "chat_template.json", "config.json", "generation_config.json",
-             "merges.txt", "model.safetensors", "preprocessor_config.json",
-             "processor_config.json", "special_tokens_map.json", "tokenizer.json",
-             "tokenizer_config.json", "vocab.json")
-HUB_SPECIALS = {"<|endoftext|>": 151643, "<|im_start|>": 151644, "<|im_end|>": 151645,
-                "<image>": 151646, "<video>": 151647}
-
 
 def _keys(d, prefix=""):
     out = set()
@@ -111,74 +104,13 @@ def _keys(d, prefix=""):
     return out
 
 
-def _hub_tokenizer_json() -> dict:
-    """A byte-level BPE with the Qwen2 special ids: bytes, some merges, filler up to 151643."""
-    from tokenizers import pre_tokenizers
-
-    alphabet = sorted(pre_tokenizers.ByteLevel.alphabet())
-    vocab = {ch: i for i, ch in enumerate(alphabet)}
-    merges = []
-    for word in ("Normal", "Early", "Emergency"):
-        cur = word[0]
-        for ch in word[1:]:
-            merges.append([cur, ch])
-            if cur + ch not in vocab:
-                vocab[cur + ch] = len(vocab)
-            cur += ch
-    for i in range(len(vocab), 151643):
-        vocab[f"<filler_{i}>"] = i
-    added = [{"id": i, "content": t, "single_word": False, "lstrip": False, "rstrip": False,
-              "normalized": False, "special": True} for t, i in HUB_SPECIALS.items()]
-    return {"version": "1.0", "truncation": None, "padding": None, "added_tokens": added,
-            "normalizer": {"type": "NFC"},
-            "pre_tokenizer": {"type": "ByteLevel", "add_prefix_space": False, "trim_offsets": False,
-                              "use_regex": True},
-            "post_processor": {"type": "ByteLevel", "add_prefix_space": False,
-                               "trim_offsets": False, "use_regex": True},
-            "decoder": {"type": "ByteLevel", "add_prefix_space": False, "trim_offsets": False,
-                        "use_regex": True},
-            "model": {"type": "BPE", "dropout": None, "unk_token": None,
-                      "continuing_subword_prefix": "", "end_of_word_suffix": "",
-                      "fuse_unk": False, "byte_fallback": False, "ignore_merges": False,
-                      "vocab": vocab, "merges": merges}}
-
-
 def _hub_dir(out: Path) -> Path:
     """A small model laid out exactly as llava-onevision-qwen2-0.5b-ov-hf, with its keys."""
-    from transformers import LlavaOnevisionConfig, LlavaOnevisionForConditionalGeneration
-
-    out.mkdir()
-    raw = json.loads((REFERENCE / "config.json").read_text())
-    raw["text_config"].update(hidden_size=16, intermediate_size=32, num_hidden_layers=1,
-                              num_attention_heads=2, num_key_value_heads=1)
-    raw["vision_config"].update(hidden_size=16, intermediate_size=32, num_hidden_layers=1,
-                                num_attention_heads=2, image_size=56)
-    raw["image_grid_pinpoints"] = [[56, 56]]
-    torch.manual_seed(0)
-    model = LlavaOnevisionForConditionalGeneration(LlavaOnevisionConfig.from_dict(raw))
-    model.save_pretrained(out)
-    (out / "config.json").write_text(json.dumps(raw, indent=2))  # the hub's own keys
-    prep = json.loads((REFERENCE / "preprocessor_config.json").read_text())
-    prep.update(size={"height": 56, "width": 56}, crop_size={"height": 56, "width": 56},
-                image_grid_pinpoints=[[56, 56]])
-    (out / "preprocessor_config.json").write_text(json.dumps(prep))
-    (out / "processor_config.json").write_text(json.dumps(
-        {"num_image_tokens": 16, "processor_class": "LlavaOnevisionProcessor",
-         "vision_feature_select_strategy": "full"}))
-    tok = _hub_tokenizer_json()
-    (out / "tokenizer.json").write_text(json.dumps(tok))
-    (out / "vocab.json").write_text(json.dumps(tok["model"]["vocab"]))
-    (out / "merges.txt").write_text("#version: 0.2\n" + "".join(f"{a} {b}\n" for a, b in
-                                                              tok["model"]["merges"]))
-    (out / "added_tokens.json").write_text(json.dumps(HUB_SPECIALS))
-    (out / "special_tokens_map.json").write_text(json.dumps(
-        {"additional_special_tokens": ["<|im_start|>", "<|im_end|>"],
-         "eos_token": "<|im_end|>", "pad_token": "<|endoftext|>"}))
-    (out / "tokenizer_config.json").write_text(json.dumps(
-        {"tokenizer_class": "Qwen2Tokenizer", "padding_side": "right",
-         "model_max_length": 32768, "eos_token": "<|im_end|>", "pad_token": "<|endoftext|>"}))
-    (out / "chat_template.json").write_text(json.dumps({"chat_template": "{{ messages }}"}))
-    return out
+    return write_hub_layout(
+        out, text={"hidden_size": 16, "intermediate_size": 32, "num_hidden_layers": 1,
+                   "num_attention_heads": 2, "num_key_value_heads": 1},
+        vision={"hidden_size": 16, "intermediate_size": 32, "num_hidden_layers": 1,
+                "num_attention_heads": 2, "image_size": 56})
 
 
 def test_a_hub_layout_directory_loads_unchanged(tmp_path):
