@@ -31,6 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mllm-latency", type=float, default=0.0,
                         help="[s] simulated MLLM latency in-process (0.68: the paper's A100 "
                         "decision-only)")
+    parser.add_argument("--mllm-mode", choices=("signal", "decision", "full"),
+                        default="decision", help="in-process MLLM mode (the gateway's default: "
+                        "decision)")
     parser.add_argument("--model", default=None, help="MLLM model dir (default: the tiny one)")
     parser.add_argument("--out", required=True, help="output directory")
     parser.add_argument("--seed", type=int, default=0)
@@ -60,7 +63,8 @@ def make_decider(args: argparse.Namespace):
         from .deciders import RuleDecider
         return RuleDecider()
     from .dual import DualDecider, InProcessMllm
-    mllm = InProcessMllm(args.model)
+    import proto
+    mllm = InProcessMllm(args.model, mode=proto.Mode(args.mllm_mode))
     return DualDecider(mllm.infer, mllm_interval_s=args.mllm_interval,
                        mllm_latency_s=args.mllm_latency, mllm_only=args.config == "mllm")
 
@@ -97,7 +101,8 @@ def run(args: argparse.Namespace) -> int:
             decider.close()
     meta = {"decider": ("http " + args.gateway_url) if args.gateway_url and decider
             else "in-process", "mllm_interval_s": args.mllm_interval,
-            "mllm_latency_s": args.mllm_latency, "seed": args.seed,
+            "mllm_latency_s": args.mllm_latency, "mllm_mode": args.mllm_mode,
+            "seed": args.seed,
             "decision_hz": args.decision_hz, "wall_s": round(time.perf_counter() - t0, 2)}
     report = write_report(args.out, rows, logs, suite=args.suite, config=args.config,
                           meta=meta, plots=not args.no_plots)

@@ -226,7 +226,9 @@ def run_scenario(scenario: Scenario, decider: Decider | None, config: RunnerConf
         elif setup.done is not None and setup.done(world.snapshot()):
             end = "protocol_end"
         elif scenario.stop_completes and stopped_for >= cfg.stop_hold_s:
-            end = "stopped"
+            front = ego.x + snap.ego.length / 2
+            near = setup.conflict_x is None or setup.conflict_x - front <= setup.stop_zone
+            end = "stopped" if near else "stopped_early"
         if end:
             log.end_reason = end
             break

@@ -36,6 +36,10 @@ class Setup:
     # the protocol's successful end, e.g. CCRm: the ego has slowed to the target's speed
     done: Callable[[Snapshot], bool] | None = None
     time_headway: float | None = None  # [s] the planner's IDM time gap, if the test sets one
+    # [m] world x of the open-loop impact (ego front); a stop counts as the protocol's end
+    # only within `stop_zone` metres of it (a stop far before the hazard is not a success)
+    conflict_x: float | None = None
+    stop_zone: float = 20.0
 
     def world(self, dt: float) -> World:
         return World(self.road, KinematicBicycle(EGO_PARAMS, self.ego_start, dt), self.actors)

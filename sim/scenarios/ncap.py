@@ -36,8 +36,9 @@ def _stopped_or_matched(target_id: str, test_speed: float):
     """Test end of the moving-target protocols: the ego has slowed to the target's speed."""
     def done(s: Snapshot) -> bool:
         tgt = next(a for a in s.actors if a.id == target_id)
+        gap = tgt.x - tgt.length / 2 - (s.ego.x + EGO_FRONT)
         return (s.ego.speed < test_speed - 1.0 and s.ego.speed <= tgt.speed + 0.3
-                and tgt.x > s.ego.x)
+                and 0.0 < gap < 25.0)
     return done
 
 
@@ -49,7 +50,7 @@ def _ccrs(sc: Scenario) -> Setup:
     tgt = vehicle("target", tx, overlap_offset(sc.params["overlap_pct"]), 0.0,
                   width=TARGET_WIDTH, color="white")
     return Setup(Road(), [tgt], BicycleState(speed=v), v, route_length=tx + 20.0,
-                 time_limit=d / v + 6.0)
+                 time_limit=d / v + 6.0, conflict_x=tx - 2.25)
 
 
 def _ccrm(sc: Scenario) -> Setup:
@@ -70,14 +71,15 @@ def _ccrb(sc: Scenario) -> Setup:
     # the test holds the headway: the planner's time gap is set so that it is its equilibrium
     stop_x = EGO_FRONT + gap + v * ev.t + v * v / (2 * sc.params["decel"])  # target stops here
     return Setup(Road(), [tgt], BicycleState(speed=v), v, route_length=stop_x + 20.0,
-                 time_limit=12.0, time_headway=max(0.5, (gap - 2.0) / v),
+                 time_limit=12.0, time_headway=max(0.5, (gap - 2.0) / v), conflict_x=stop_x,
                  done=_target_stopped)
 
 
 def _target_stopped(s: Snapshot) -> bool:
     """CCRb's end: the target has stopped and so (nearly) has the ego."""
     tgt = next(a for a in s.actors if a.id == "target")
-    return tgt.speed < 0.05 and s.ego.speed < 0.5
+    gap = tgt.x - tgt.length / 2 - (s.ego.x + EGO_FRONT)
+    return tgt.speed < 0.05 and s.ego.speed < 0.5 and gap < 25.0
 
 
 # --- vulnerable road users ----------------------------------------------------------------
@@ -96,7 +98,7 @@ def _crossing(sc: Scenario, y0: float, y1: float, speed: float, pct: float, *,
         actors.append(vehicle("parked-2", x_imp + 1.2 + 2.4, -2.95, label="parked van",
                               color="white", length=4.8, width=1.9, height=2.1))
     return Setup(Road(), actors, BicycleState(speed=v), v, route_length=x_imp + 15.0,
-                 time_limit=T_IMPACT + 10.0)
+                 time_limit=T_IMPACT + 10.0, conflict_x=x_imp)
 
 
 def _cpna(sc: Scenario) -> Setup:

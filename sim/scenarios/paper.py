@@ -68,6 +68,7 @@ def paper_suite(seed: int = 0) -> list[Scenario]:
         out.append(Scenario(f"paper-occluded-pedestrian-{v}kmh", "paper",
                             "paper-occluded-pedestrian", v, _occluded, seed,
                             {"ped_kmh": 5.0, "impact_y": 0.4, "van_stopped_s": 2.0},
+                            stop_completes=False,
                             blind_spot="the pedestrian is hidden behind the braking van in "
                             "the left lane; the planner does not yield to a crossing VRU "
                             "before it is in its lane"))
