@@ -20,7 +20,14 @@ from fastapi.responses import Response
 from proto import DecideRequest, DecideResponse, Limits, Scene
 from services.common import ServiceError, install_common, parse_body
 
-from .clients import HttpMllmClient, HttpRuleClient, LocalRuleClient, MllmClient, RuleClient
+from .clients import (
+    FastRuleClient,
+    HttpMllmClient,
+    HttpRuleClient,
+    LocalRuleClient,
+    MllmClient,
+    RuleClient,
+)
 from .config import GatewaySettings
 from .decision_log import DecisionLog
 from .metrics import GatewayMetrics
@@ -42,7 +49,8 @@ def build_service(settings: GatewaySettings, *, rule: RuleClient | None = None,
                   clock: Callable[[], float] = time.perf_counter) -> DecideService:
     """A `DecideService` with HTTP clients for whatever is not given (call in a loop)."""
     if rule is None:
-        rule = HttpRuleClient(settings.rule_url, max_connections=settings.rule_max_connections)
+        kind = FastRuleClient if settings.rule_client == "fast" else HttpRuleClient
+        rule = kind(settings.rule_url, max_connections=settings.rule_max_connections)
     if mllm is None and settings.mllm_url:
         mllm = HttpMllmClient(settings.mllm_url, max_connections=settings.mllm_max_inflight)
     log = None
@@ -51,7 +59,6 @@ def build_service(settings: GatewaySettings, *, rule: RuleClient | None = None,
                           max_bytes=settings.log_max_bytes, backups=settings.log_backups)
     service = DecideService(settings, rule=rule, local_rule=local_rule or LocalRuleClient(),
                             mllm=mllm, log=log, metrics=metrics, clock=clock)
-    service.warm_up(WARM_UP_SCENE)
     return service
 
 
@@ -67,6 +74,7 @@ def create_app(settings: GatewaySettings | None = None, *, rule: RuleClient | No
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
         service = build_service(settings, rule=rule, local_rule=local_rule, mllm=mllm,
                                 metrics=metrics, clock=clock)
+        await service.warm_up(WARM_UP_SCENE)
         holder["service"] = service
         try:
             yield

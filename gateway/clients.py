@@ -12,6 +12,7 @@ library in-process (the simulator's and the fallback's path). Exceptions:
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import Callable
 from typing import Protocol
 
@@ -20,7 +21,10 @@ from pydantic import ValidationError
 
 from proto import InferRequest, InferResponse, RuleDecision, Scene
 
+from .http11 import Http11Pool, HttpProtocolError
+
 __all__ = [
+    "FastRuleClient",
     "HttpMllmClient",
     "HttpRuleClient",
     "LocalRuleClient",
@@ -76,15 +80,22 @@ def _classify(exc: httpx.HTTPError, what: str) -> UpstreamError:
     return UpstreamFailed(f"{what}: {type(exc).__name__}: {exc}")
 
 
-def _check_status(response: httpx.Response, what: str) -> None:
-    if response.status_code == 200:
+def _check_status(status: int, content: bytes, what: str) -> None:
+    if status == 200:
         return
-    detail = response.text[:200]
-    if response.status_code == 504:
+    detail = content[:200].decode("utf-8", "replace")
+    if status == 504:
         raise UpstreamTimeout(f"{what}: 504 {detail}")
-    if response.status_code == 503:
+    if status == 503:
         raise UpstreamUnavailable(f"{what}: 503 {detail}")
-    raise UpstreamFailed(f"{what}: {response.status_code} {detail}")
+    raise UpstreamFailed(f"{what}: {status} {detail}")
+
+
+def _rule_decision(content: bytes) -> RuleDecision:
+    try:
+        return RuleDecision.model_validate_json(content)
+    except ValidationError as exc:
+        raise UpstreamFailed(f"rule service: answer is not a RuleDecision: {exc}") from exc
 
 
 class HttpRuleClient:
@@ -105,14 +116,36 @@ class HttpRuleClient:
             response = await self._client.post(self._url, content=body, timeout=timeout_s)
         except httpx.HTTPError as exc:
             raise _classify(exc, "rule service") from exc
-        _check_status(response, "rule service")
-        try:
-            return RuleDecision.model_validate_json(response.content)
-        except ValidationError as exc:
-            raise UpstreamFailed(f"rule service: answer is not a RuleDecision: {exc}") from exc
+        _check_status(response.status_code, response.content, "rule service")
+        return _rule_decision(response.content)
 
     async def aclose(self) -> None:
         await self._client.aclose()
+
+
+class FastRuleClient:
+    """`POST {base_url}/v1/assess` on `gateway.http11` (about 1 ms cheaper than httpx)."""
+
+    def __init__(self, base_url: str, *, max_connections: int = 32) -> None:
+        self._pool = Http11Pool(base_url, max_connections=max_connections)
+
+    async def assess(self, scene: Scene, *, scene_json: bytes | None = None,
+                     timeout_s: float) -> RuleDecision:
+        body = scene_json if scene_json is not None else scene.model_dump_json().encode()
+        try:
+            async with asyncio.timeout(timeout_s):
+                status, content = await self._pool.post("/v1/assess", body)
+        except TimeoutError as exc:
+            raise UpstreamTimeout("rule service: no answer in time") from exc
+        except (OSError, asyncio.IncompleteReadError) as exc:
+            raise UpstreamUnavailable(f"rule service: {type(exc).__name__}: {exc}") from exc
+        except HttpProtocolError as exc:
+            raise UpstreamFailed(f"rule service: {exc}") from exc
+        _check_status(status, content, "rule service")
+        return _rule_decision(content)
+
+    async def aclose(self) -> None:
+        await self._pool.aclose()
 
 
 class HttpMllmClient:
@@ -132,7 +165,7 @@ class HttpMllmClient:
                                                timeout=timeout_s)
         except httpx.HTTPError as exc:
             raise _classify(exc, "MLLM service") from exc
-        _check_status(response, "MLLM service")
+        _check_status(response.status_code, response.content, "MLLM service")
         try:
             return InferResponse.model_validate_json(response.content)
         except ValidationError as exc:

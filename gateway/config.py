@@ -32,14 +32,18 @@ class GatewaySettings(BaseSettings):
     rule_url: str = Field("http://127.0.0.1:8101", description="rule service base URL")
     mllm_url: str | None = Field("http://127.0.0.1:8102",
                                  description="MLLM service base URL; empty: rule path only")
+    rule_client: Literal["fast", "httpx"] = Field(
+        "fast", description="fast: the minimal keep-alive HTTP/1.1 client (gateway.http11, "
+        "about 1 ms cheaper per call here); httpx: httpx.AsyncClient (also https)")
 
     # the budget
     budget_ms: float = Field(50.0, gt=0, le=60_000,
                              description="[ms] default answer budget: a 20 Hz control loop "
                              "leaves 50 ms per cycle")
-    margin_ms: float = Field(3.0, ge=0,
+    margin_ms: float = Field(5.0, ge=0,
                              description="[ms] kept back from the budget for arbitration, the "
-                             "decision log and writing the answer")
+                             "decision log, writing the answer and event-loop lag (measured "
+                             "up to ~3 ms with 4 concurrent clients on 2 cores)")
     rule_timeout_ms: float = Field(20.0, gt=0,
                                    description="[ms] most a rule-service call may take; the "
                                    "service answers in about 1 ms, so 20 ms means it is sick")

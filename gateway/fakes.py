@@ -108,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
                             brake_probability=args.brake_probability)
     else:
         app = rule_standin_app()
-    uvicorn.run(app, host=args.host, port=args.port, log_level="warning", access_log=False)
+    uvicorn.run(app, host=args.host, port=args.port, log_level="warning", access_log=False,
+                timeout_graceful_shutdown=1)
     return 0
 
 

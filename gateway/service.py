@@ -305,9 +305,16 @@ class DecideService:
 
     # -- lifecycle ---------------------------------------------------------------------------
 
-    def warm_up(self, scene: Scene) -> None:
-        """Run the in-process rule once, so that its first fallback is not its slowest."""
+    async def warm_up(self, scene: Scene, *, rule_calls: int = 3) -> None:
+        """Run the in-process rule once and open pooled connections to the rule service, so
+        that the first requests do not pay for cold paths (failures here count for nothing)."""
         self._local.assess_now(scene)
+        scene_json = scene.model_dump_json().encode()
+        for _ in range(rule_calls):
+            try:
+                await self._rule.assess(scene, scene_json=scene_json, timeout_s=1.0)
+            except UpstreamError:
+                break
 
     async def aclose(self) -> None:
         for task in list(self._tasks):

@@ -1,0 +1,185 @@
+"""What the gateway adds over a direct rule call, with the MLLM healthy, slow and dead.
+
+    python bench/gateway_latency.py [--requests 1000] [--budget-ms 50] [--out result.json]
+
+Starts the rule service (`dual-aeb serve rule`), fake MLLMs (`gateway.fakes`: healthy
+answering in `--healthy-ms`, slow answering in `--slow-ms`, beyond the budget) and one
+gateway per MLLM case, all on 127.0.0.1. Each case sends `--requests` back-to-back requests
+from one keep-alive client, alternating a direct `POST /v1/assess` with the same scene and a
+`POST /v1/decide` through the gateway, so both see the same machine state. A stream of
+frames at 20 Hz (stream clock) goes through the gateway, so the MLLM is asked every
+`mllm_interval_s` (2.5 s = 50 requests) while the rules say normal (scene `clear`), and on
+every request while they brake (scene `hazard`, a stopped car 15 m ahead at 10 m/s).
+
+Latencies are measured from send to answer by the client (closed loop: one request at a
+time, so there is no queueing and no coordinated omission to correct for).
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import contextlib
+import json
+import os
+import platform
+import random
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+
+REPO = Path(__file__).resolve().parents[1]
+PLAN = [{"t": 0.5 * i, "x": 5.0 * i, "y": 0.0} for i in range(1, 7)]
+SCENES = {
+    "clear": {"ego": {"speed": 10.0}, "agents": [], "plan": PLAN},
+    "hazard": {"ego": {"speed": 10.0}, "plan": PLAN, "agents": [
+        {"id": "veh-7", "category": "vehicle", "x": 15.0, "y": 0.0, "heading": 0.0,
+         "length": 4.5, "width": 1.8, "attributes": {"color": "black"}}]},
+}
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def start(args: list[str]) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", *args], cwd=REPO,
+                            env={**os.environ, "PYTHONPATH": str(REPO)},
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def wait_ready(url: str, timeout_s: float = 60.0) -> None:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        with contextlib.suppress(httpx.HTTPError):
+            if httpx.get(url + "/readyz", timeout=1.0).status_code == 200:
+                return
+        time.sleep(0.05)
+    raise TimeoutError(f"{url} not ready")
+
+
+def pct(values: list[float], q: float) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, int(q * len(ordered)))]
+
+
+def run_case(client: httpx.Client, rule: str, gateway: str, scene_name: str, n: int,
+             budget_ms: float, frame: str) -> dict:
+    scene = SCENES[scene_name]
+    stream = f"bench-{scene_name}-{random.randrange(1 << 30)}"
+    direct, via, sources, fallbacks = [], [], {}, {}
+    for i in range(-20, n):  # 20 warm-up rounds, not counted
+        t = time.perf_counter()
+        response = client.post(rule + "/v1/assess", json=scene)
+        d = (time.perf_counter() - t) * 1e3
+        assert response.status_code == 200, response.text
+        body = {"stream_id": stream, "timestamp": (i + 20) * 0.05, "scene": scene,
+                "frame": frame, "budget_ms": budget_ms}
+        t = time.perf_counter()
+        response = client.post(gateway + "/v1/decide", json=body)
+        g = (time.perf_counter() - t) * 1e3
+        assert response.status_code == 200, response.text
+        if i < 0:
+            continue
+        out = response.json()
+        direct.append(d)
+        via.append(g)
+        sources[out["source"]] = sources.get(out["source"], 0) + 1
+        reason = out["fallback_reason"] or "none"
+        fallbacks[reason] = fallbacks.get(reason, 0) + 1
+    return {
+        "direct_p50": pct(direct, 0.5), "direct_p99": pct(direct, 0.99),
+        "gateway_p50": pct(via, 0.5), "gateway_p99": pct(via, 0.99), "gateway_max": max(via),
+        "added_p50": pct(via, 0.5) - pct(direct, 0.5),
+        "added_mean": statistics.fmean(via) - statistics.fmean(direct),
+        "over_budget": sum(v > budget_ms for v in via), "sources": sources,
+        "fallbacks": fallbacks,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--requests", type=int, default=1000, help="per case")
+    parser.add_argument("--budget-ms", type=float, default=50.0)
+    parser.add_argument("--healthy-ms", type=float, default=10.0,
+                        help="the healthy fake MLLM's answer time")
+    parser.add_argument("--slow-ms", type=float, default=300.0,
+                        help="the slow fake MLLM's answer time (beyond the budget)")
+    parser.add_argument("--frame-bytes", type=int, default=30_000,
+                        help="size of the (random) frame sent with each request")
+    parser.add_argument("--out", type=Path, help="write the results as JSON here")
+    args = parser.parse_args(argv)
+
+    frame = base64.b64encode(random.randbytes(args.frame_bytes)).decode()
+    procs: list[subprocess.Popen] = []
+    tmp = Path(tempfile.mkdtemp(prefix="gw-bench-"))
+    try:
+        rule_port = free_port()
+        procs.append(start(["cli.main", "serve", "rule", "--host", "127.0.0.1",
+                            "--port", str(rule_port)]))
+        rule = f"http://127.0.0.1:{rule_port}"
+        mllms = {"healthy": ("healthy", args.healthy_ms), "slow": ("slow", args.slow_ms)}
+        mllm_urls = {"dead": f"http://127.0.0.1:{free_port()}"}
+        for name, (behaviour, delay_ms) in mllms.items():
+            port = free_port()
+            procs.append(start(["gateway.fakes", "mllm", "--port", str(port), "--behaviour",
+                                behaviour, "--delay-s", str(delay_ms / 1e3), "--action",
+                                "early_warning", "--brake-probability", "0.3"]))
+            mllm_urls[name] = f"http://127.0.0.1:{port}"
+        gateways = {}
+        for name in ("healthy", "slow", "dead"):
+            port = free_port()
+            procs.append(start(["cli.main", "serve", "gateway", "--host", "127.0.0.1",
+                                "--port", str(port), "--rule-url", rule, "--mllm-url",
+                                mllm_urls[name], "--log-path", str(tmp / f"{name}.jsonl")]))
+            gateways[name] = f"http://127.0.0.1:{port}"
+        for url in [rule, *mllm_urls.values(), *gateways.values()]:
+            if url != mllm_urls["dead"]:
+                wait_ready(url)
+
+        results = {}
+        with httpx.Client(timeout=10) as client:
+            for mllm in ("healthy", "slow", "dead"):
+                for scene in ("clear", "hazard"):
+                    results[f"{mllm}/{scene}"] = run_case(client, rule, gateways[mllm], scene,
+                                                          args.requests, args.budget_ms, frame)
+    finally:
+        for proc in procs:
+            proc.send_signal(signal.SIGTERM)
+        for proc in procs:
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+
+    machine = (f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+               f"Python {platform.python_version()}")
+    print(f"machine: {machine}; {args.requests} requests per case, budget {args.budget_ms} ms,"
+          f" frame {args.frame_bytes} B, healthy MLLM {args.healthy_ms} ms, slow "
+          f"{args.slow_ms} ms")
+    print("| MLLM / scene | rule p50 | rule p99 | gateway p50 | gateway p99 | gateway max "
+          "| added p50 | over budget | sources | fallbacks |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for case, r in results.items():
+        print(f"| {case} | {r['direct_p50']:.2f} | {r['direct_p99']:.2f} | "
+              f"{r['gateway_p50']:.2f} | {r['gateway_p99']:.2f} | {r['gateway_max']:.2f} | "
+              f"{r['added_p50']:+.2f} | {r['over_budget']} | {r['sources']} | "
+              f"{r['fallbacks']} |")
+    if args.out:
+        args.out.write_text(json.dumps({"machine": machine, "args": {
+            k: str(v) for k, v in vars(args).items()}, "results": results}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

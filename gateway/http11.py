@@ -1,0 +1,143 @@
+"""A minimal keep-alive HTTP/1.1 POST client on asyncio streams, for the rule-service hot path.
+
+Why not httpx here: measured on the reference machine (2 cores), an `httpx.AsyncClient`
+POST to the rule service costs about 1 ms more than the same request written on a pooled
+asyncio stream, which alone would break the gateway's goal of adding at most 1 ms at p50.
+This client does only what that path needs: plain `http://`, POST with a body of known
+length, answers framed by Content-Length or chunked, a bounded pool of idle connections,
+and one retry on a fresh connection when a reused one turns out closed by the server
+(the request it carries, `/v1/assess`, is pure, so repeating it is safe). A connection
+whose exchange did not finish cleanly (error, cancellation by a timeout) is closed, never
+reused. httpx stays in use for the MLLM (`HttpMllmClient`) and as `rule_client = "httpx"`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections import deque
+from urllib.parse import urlsplit
+
+__all__ = ["Http11Pool", "HttpProtocolError"]
+
+MAX_HEADER_BYTES = 64 * 1024
+MAX_BODY_BYTES = 16 * 1024 * 1024
+
+
+class HttpProtocolError(Exception):
+    """The peer's answer is not HTTP/1.1 as expected."""
+
+
+class _Conn:
+    __slots__ = ("reader", "writer")
+
+    def __init__(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self.reader, self.writer = reader, writer
+
+    def usable(self) -> bool:
+        return not self.reader.at_eof() and not self.writer.is_closing()
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+class Http11Pool:
+    """POSTs to one `http://host:port`, at most `max_connections` at once."""
+
+    def __init__(self, base_url: str, *, max_connections: int = 32) -> None:
+        parts = urlsplit(base_url)
+        if parts.scheme != "http" or not parts.hostname:
+            raise ValueError(f"{base_url!r}: only http://host[:port] URLs are supported here; "
+                             "use rule_client=httpx for https")
+        self._host = parts.hostname
+        self._port = parts.port or 80
+        self._prefix = parts.path.rstrip("/")
+        self._host_header = parts.netloc.encode()
+        self._idle: deque[_Conn] = deque()
+        self._slots = asyncio.Semaphore(max_connections)
+        self._max = max_connections
+
+    async def post(self, path: str, body: bytes,
+                   content_type: bytes = b"application/json") -> tuple[int, bytes]:
+        """(status, body) of `POST path`; raises OSError / IncompleteReadError on I/O."""
+        head = b"".join((b"POST ", (self._prefix + path).encode(), b" HTTP/1.1\r\nhost: ",
+                         self._host_header, b"\r\ncontent-type: ", content_type,
+                         b"\r\ncontent-length: ", str(len(body)).encode(), b"\r\n\r\n"))
+        async with self._slots:
+            while self._idle:
+                conn = self._idle.pop()
+                if not conn.usable():
+                    conn.close()
+                    continue
+                try:
+                    return await self._exchange(conn, head, body)
+                except (ConnectionError, asyncio.IncompleteReadError):
+                    pass  # the server closed it while idle: once more on a new connection
+            reader, writer = await asyncio.open_connection(self._host, self._port)
+            return await self._exchange(_Conn(reader, writer), head, body)
+
+    async def _exchange(self, conn: _Conn, head: bytes, body: bytes) -> tuple[int, bytes]:
+        done = False
+        try:
+            conn.writer.write(head + body)
+            await conn.writer.drain()
+            status, keep_alive, payload = await self._read_response(conn.reader)
+            done = keep_alive
+            return status, payload
+        finally:
+            if done and len(self._idle) < self._max:
+                self._idle.append(conn)
+            else:
+                conn.close()
+
+    @staticmethod
+    async def _read_response(reader: asyncio.StreamReader) -> tuple[int, bool, bytes]:
+        try:
+            raw = await reader.readuntil(b"\r\n\r\n")
+        except asyncio.LimitOverrunError as exc:
+            raise HttpProtocolError("response head too long") from exc
+        if len(raw) > MAX_HEADER_BYTES:
+            raise HttpProtocolError("response head too long")
+        lines = raw.decode("latin-1").split("\r\n")
+        parts = lines[0].split(" ", 2)
+        if len(parts) < 2 or not parts[0].startswith("HTTP/1.") or not parts[1].isdigit():
+            raise HttpProtocolError(f"bad status line {lines[0][:80]!r}")
+        status = int(parts[1])
+        headers = {}
+        for line in lines[1:]:
+            if line:
+                name, _, value = line.partition(":")
+                headers[name.strip().lower()] = value.strip()
+        keep_alive = headers.get("connection", "").lower() != "close" \
+            and parts[0] == "HTTP/1.1"
+        if "chunked" in headers.get("transfer-encoding", "").lower():
+            chunks, size = [], 0
+            while True:
+                size_line = await reader.readuntil(b"\r\n")
+                n = int(size_line.split(b";", 1)[0].strip() or b"0", 16)
+                if n == 0:
+                    while (await reader.readuntil(b"\r\n")) != b"\r\n":
+                        pass  # trailers
+                    break
+                size += n
+                if size > MAX_BODY_BYTES:
+                    raise HttpProtocolError("response body too large")
+                chunks.append(await reader.readexactly(n))
+                await reader.readexactly(2)
+            return status, keep_alive, b"".join(chunks)
+        length = headers.get("content-length")
+        if length is None or not length.isdigit():
+            if status in (204, 304):
+                return status, keep_alive, b""
+            raise HttpProtocolError("response without content-length")
+        if int(length) > MAX_BODY_BYTES:
+            raise HttpProtocolError("response body too large")
+        return status, keep_alive, await reader.readexactly(int(length))
+
+    async def aclose(self) -> None:
+        while self._idle:
+            conn = self._idle.pop()
+            conn.close()
+            try:
+                await conn.writer.wait_closed()
+            except (OSError, ConnectionError):
+                pass

@@ -1,0 +1,286 @@
+"""The gateway against live processes: the real rule service, fake MLLMs (healthy, slow,
+hung: the faults injected), dead ports, and a kill -9 of the gateway."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import httpx
+import pytest
+from gw_helpers import (
+    REPO,
+    decide_body,
+    fake_mllm_args,
+    free_port,
+    gateway_args,
+    rule_server_args,
+    scene,
+    wait_ready,
+)
+
+from gateway.decision_log import read_log
+from services.rule_aeb import assess
+
+# Timing on a shared 2-core machine: "within budget plus a few ms" for nearly every answer,
+# and no answer anywhere near what waiting for the MLLM would cost (its deadline is 4 s).
+SLACK_MS = 5.0
+STALL_MS = 60.0  # an oversubscribed OS may stall a process this long, rarely
+MOSTLY = 0.9
+
+
+def assert_in_budget(samples: list[tuple[float, float]], slack_ms: float = SLACK_MS) -> None:
+    """(elapsed, budget) pairs: all within budget + STALL_MS, MOSTLY within budget + slack."""
+    late = sorted(elapsed - budget for elapsed, budget in samples)
+    assert late[-1] <= STALL_MS, late
+    assert late[int(MOSTLY * len(late)) - 1] <= slack_ms, late
+
+
+class Cluster:
+    """Server processes started together, each ready, all stopped at the end."""
+
+    def __init__(self) -> None:
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, args: list[str], port: int) -> str:
+        proc = subprocess.Popen([sys.executable, "-m", *args], cwd=REPO,
+                                env={**os.environ, "PYTHONPATH": str(REPO)},
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        self.procs.append(proc)
+        proc.url = f"http://127.0.0.1:{port}"  # type: ignore[attr-defined]
+        return proc.url  # type: ignore[attr-defined]
+
+    def wait(self) -> None:
+        for proc in self.procs:
+            wait_ready(proc.url, proc, timeout_s=40)  # type: ignore[attr-defined]
+
+    def stop(self) -> None:
+        for proc in self.procs:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for proc in self.procs:
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+@pytest.fixture(scope="module")
+def urls(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, str]]:
+    logs = tmp_path_factory.mktemp("logs")
+    cluster = Cluster()
+    ports = {name: free_port() for name in ("rule", "healthy", "slow", "hang", "dead")}
+    rule = cluster.start(rule_server_args(ports["rule"]), ports["rule"])
+    mllm = {
+        "healthy": cluster.start(fake_mllm_args(ports["healthy"], delay_s=0.005,
+                                                action="early_warning", p=0.3),
+                                 ports["healthy"]),
+        "slow": cluster.start(fake_mllm_args(ports["slow"], "slow", delay_s=0.3,
+                                             action="early_warning", p=0.35), ports["slow"]),
+        "hang": cluster.start(fake_mllm_args(ports["hang"], "hang"), ports["hang"]),
+        "dead": f"http://127.0.0.1:{ports['dead']}",  # nothing listens there
+    }
+    out = {"rule": rule, **{f"mllm_{k}": v for k, v in mllm.items()}}
+    for name, rule_url, mllm_url in (("gw_normal", rule, mllm["healthy"]),
+                                     ("gw_slow", rule, mllm["slow"]),
+                                     ("gw_hang", rule, mllm["hang"]),
+                                     ("gw_dead_mllm", rule, mllm["dead"]),
+                                     ("gw_dead_rule", f"http://127.0.0.1:{free_port()}",
+                                      mllm["healthy"])):
+        port = free_port()
+        out[name] = cluster.start(gateway_args(port, rule_url, mllm_url, logs / f"{name}.jsonl",
+                                               "--breaker-reset-s", "60"), port)
+    try:
+        cluster.wait()
+        yield out
+    finally:
+        cluster.stop()
+
+
+def post(client: httpx.Client, url: str, body: dict) -> tuple[dict, float]:
+    t = time.perf_counter()
+    response = client.post(url + "/v1/decide", json=body)
+    elapsed_ms = (time.perf_counter() - t) * 1e3
+    assert response.status_code == 200, response.text
+    return response.json(), elapsed_ms
+
+
+def metric(client: httpx.Client, url: str, name: str) -> float:
+    text = client.get(url + "/metrics").text
+    return sum(float(line.rsplit(" ", 1)[1]) for line in text.splitlines()
+               if line.startswith(name) and not line.startswith("#"))
+
+
+def test_normal_path(urls: dict[str, str]) -> None:
+    gw = urls["gw_normal"]
+    with httpx.Client(timeout=5) as client:
+        post(client, gw, decide_body("warm", 0.0, budget_ms=2000))  # cold connections
+        clear, _ = post(client, gw, decide_body("n-1", 0.0))
+        assert clear["rule"]["action"] == "normal"
+        # the MLLM (healthy, says early_warning) decides fresh: it escalates
+        assert (clear["action"], clear["source"], clear["brake_signal"]) == ("early_warning",
+                                                                             "mllm", 0.3)
+        assert clear["fallback_reason"] is None and clear["mllm"]["model"] == "fake-mllm"
+        # rule emergency brake with contact in 1.04 s > the 1.0 s floor: de-escalated
+        truck, _ = post(client, gw, decide_body("n-2", 0.0, ahead_m=15.0))
+        assert truck["rule"]["action"] == "emergency_braking"
+        assert (truck["action"], truck["brake"], truck["source"]) == ("early_warning", False,
+                                                                      "mllm")
+        # contact in ~0.3 s: the safety floor keeps the emergency brake
+        close, _ = post(client, gw, decide_body("n-3", 0.0, ahead_m=7.0))
+        assert close["rule"]["time_to_collision"] <= 1.0
+        assert (close["action"], close["brake"], close["source"]) == ("emergency_braking",
+                                                                      True, "rule")
+        assert "safety floor" in close["reason"] and close["brake_signal"] == 1.0
+        assert metric(client, gw, 'dual_aeb_gateway_decisions_total{action="early_warning"'
+                      ',source="mllm"}') == 3
+        assert metric(client, gw, "dual_aeb_gateway_mllm_calls_total{outcome=\"ok\"}") == 4
+        bad = client.post(gw + "/v1/decide", json={"stream_id": "x", "timestamp": 0})
+        assert bad.status_code == 422 and "scene" in bad.text
+        big = client.post(gw + "/v1/decide", content=b"x" * 4_100_000)
+        assert big.status_code == 413
+
+
+def test_slow_mllm_answers_within_budget_then_the_cached_verdict(urls: dict[str, str]) -> None:
+    gw = urls["gw_slow"]
+    with httpx.Client(timeout=5) as client:
+        post(client, gw, decide_body("warm", 0.0, frame=None))
+        first, elapsed = post(client, gw, decide_body("s-1", 0.0, budget_ms=50))
+        assert_in_budget([(elapsed, 50.0)], slack_ms=STALL_MS)
+        assert (first["source"], first["fallback_reason"]) == ("rule", "mllm_timeout")
+        assert first["action"] == first["rule"]["action"] == "normal"
+        time.sleep(0.4)  # the call (0.3 s) finishes in the background
+        later, _ = post(client, gw, decide_body("s-1", 0.5, budget_ms=50))
+        assert (later["source"], later["action"], later["mllm_age_s"]) == ("mllm_cached",
+                                                                           "early_warning", 0.5)
+        assert later["fallback_reason"] is None and later["brake_signal"] == 0.35
+
+
+def check_hung_answers(results: list[tuple[dict, float, float]],
+                       client_slack_ms: float = SLACK_MS) -> None:
+    """Answers of the hung-MLLM gateway: the rule's decision, a fallback reason, in time."""
+    expected = assess(scene(15.0))
+    for out, _, _ in results:
+        # with a 20 ms budget on a loaded machine the rule service may get too little time
+        # too; then the in-process decision, equally right, and that reason
+        assert out["fallback_reason"] in ("mllm_timeout", "rule_service_unavailable")
+        assert (out["source"], out["action"], out["brake"]) == ("rule", expected.action, True)
+        assert out["rule"]["time_to_collision"] == expected.time_to_collision
+    assert_in_budget([(elapsed, budget) for _, elapsed, budget in results], client_slack_ms)
+    assert_in_budget([(out["timings_ms"]["total"], budget) for out, _, budget in results],
+                     slack_ms=0.0)  # as the gateway measured it
+
+
+def test_hung_mllm_every_answer_within_budget(urls: dict[str, str]) -> None:
+    gw = urls["gw_hang"]
+    results = []
+    with httpx.Client(timeout=5) as client:
+        post(client, gw, decide_body("warm", 0.0, frame=None))
+        for i in range(30):
+            budget = (20.0, 35.0, 50.0)[i % 3]
+            out, elapsed = post(client, gw, decide_body(f"h-{i % 2}", i * 0.05, ahead_m=15.0,
+                                                        budget_ms=budget))
+            results.append((out, elapsed, budget))
+        check_hung_answers(results)
+        timeouts = metric(client, gw, 'dual_aeb_gateway_fallbacks_total{reason="mllm_timeout"}')
+        assert timeouts >= 0.9 * 30
+        assert metric(client, gw, "dual_aeb_gateway_over_budget_total") <= 0.1 * 30
+
+
+def test_hung_mllm_concurrent_streams_within_budget(urls: dict[str, str]) -> None:
+    gw = urls["gw_hang"]
+    local = threading.local()
+
+    def one(i: int) -> tuple[dict, float, float]:
+        budget = (20.0, 35.0, 50.0)[i % 3]
+        if not hasattr(local, "client"):
+            local.client = httpx.Client(timeout=5)
+            post(local.client, gw, decide_body("warm", 0.0, frame=None))
+        out, elapsed = post(local.client, gw, decide_body(f"c-{i % 4}", i * 0.05,
+                                                          ahead_m=15.0, budget_ms=budget))
+        return out, elapsed, budget
+
+    with ThreadPoolExecutor(4) as pool:
+        # four client threads share one GIL: the client itself adds more than in sequence
+        check_hung_answers(list(pool.map(one, range(40))), client_slack_ms=2 * SLACK_MS)
+
+
+def test_dead_mllm_breaker_opens_and_latency_falls_to_the_rule_path(
+        urls: dict[str, str]) -> None:
+    gw, rule = urls["gw_dead_mllm"], urls["rule"]
+    with httpx.Client(timeout=5) as client:
+        outs = [post(client, gw, decide_body("d-1", i * 0.1, ahead_m=15.0)) for i in range(30)]
+        # (a call the loaded OS did not run within the budget would read mllm_timeout)
+        assert {o["fallback_reason"] for o, _ in outs[:3]} <= {"mllm_unavailable",
+                                                                "mllm_timeout"}
+        assert {o["fallback_reason"] for o, _ in outs[3:]} == {"mllm_unavailable"}
+        assert metric(client, gw, 'dual_aeb_gateway_mllm_calls_total{outcome="unavailable"}') \
+            == 3
+        assert metric(client, gw, 'dual_aeb_gateway_mllm_calls_total{outcome="breaker_open"}') \
+            == 27
+        assert metric(client, gw, 'dual_aeb_gateway_breaker_state{upstream="mllm"}') == 2
+        body = scene(15.0).model_dump(mode="json", exclude_none=True)
+        direct = []
+        for _ in range(30):
+            t = time.perf_counter()
+            assert client.post(rule + "/v1/assess", json=body).status_code == 200
+            direct.append((time.perf_counter() - t) * 1e3)
+        via = [post(client, gw, decide_body("d-1", 3 + i * 0.1, ahead_m=15.0))[1]
+               for i in range(30)]
+    assert statistics.median(via) <= statistics.median(direct) + 5.0, (via, direct)
+
+
+def test_dead_rule_service_gives_the_in_process_decision(urls: dict[str, str]) -> None:
+    gw = urls["gw_dead_rule"]
+    with httpx.Client(timeout=5) as client:
+        for ahead, stream in ((None, "r-1"), (15.0, "r-2"), (7.0, "r-3"), (30.0, "r-4")):
+            out, elapsed = post(client, gw, decide_body(stream, 0.0, ahead_m=ahead,
+                                                        frame=None))
+            expected = assess(scene(ahead))
+            assert out["fallback_reason"] == "rule_service_unavailable"
+            assert (out["action"], out["source"]) == (expected.action, "rule")
+            assert out["rule"]["time_to_collision"] == expected.time_to_collision
+            assert out["rule"]["critical_agent_id"] == expected.critical_agent_id
+            assert_in_budget([(elapsed, 50.0)], slack_ms=STALL_MS)
+        assert metric(client, gw, 'dual_aeb_gateway_breaker_state{upstream="rule"}') == 2
+
+
+def test_decision_log_survives_kill_9(tmp_path: Path, urls: dict[str, str]) -> None:
+    port, log = free_port(), tmp_path / "d.jsonl"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", *gateway_args(port, urls["rule"], urls["mllm_healthy"], log,
+                                             "--log-flush-ms", "1000")],
+        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)},
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    answered = []
+    try:
+        url = f"http://127.0.0.1:{port}"
+        wait_ready(url, proc)
+        with httpx.Client(timeout=5) as client:
+            for i in range(60):
+                rid = f"req-{i}"
+                response = client.post(url + "/v1/decide", headers={"x-request-id": rid},
+                                       json=decide_body(f"k-{i % 3}", i * 0.1,
+                                                        ahead_m=(None, 15.0, 7.0)[i % 3]))
+                assert response.status_code == 200
+                assert response.headers["x-request-id"] == rid
+                answered.append((rid, response.json()["action"]))
+        proc.send_signal(signal.SIGKILL)  # at once, well inside the 1 s fsync period
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            proc.kill()
+        proc.wait()
+    logged = {r["request_id"]: r for r in read_log(log)}
+    for rid, action in answered:
+        assert rid in logged, f"{rid} was answered but is not in the log"
+        assert logged[rid]["action"] == action
