@@ -8,6 +8,7 @@ summary can be checked against its own scenario rows.
 
 from __future__ import annotations
 
+import hashlib
 from collections import Counter
 from typing import Any
 
@@ -123,6 +124,9 @@ def scenario_metrics(log) -> dict[str, Any]:
                                          if col and first_alert and first_alert.t <= col.t
                                          else None),
         "decisions": len(decisions),
+        # sha256 of the (time, action) sequence: two runs decided alike iff digests match
+        "decision_digest": hashlib.sha256(";".join(
+            f"{d.t:.3f}:{d.action}" for d in decisions).encode()).hexdigest()[:16],
         "decisions_by_action": dict(Counter(actions)),
         "decisions_by_source": dict(Counter(d.source for d in decisions)),
         "fallbacks": dict(Counter(d.fallback_reason for d in decisions if d.fallback_reason)),

@@ -71,10 +71,11 @@ def _markdown(report: dict[str, Any], plots: dict[str, str]) -> str:
              "| family | n | collision rate | success | DS | needless brakes | NCAP points |",
              "|---|---|---|---|---|---|---|"]
     for fam, f in report["by_family"].items():
+        pts = (f"{f['ncap_points']:.2f} / {f['ncap_max_points']:.0f}" if f["ncap_max_points"]
+               else "-")
         lines.append(f"| {fam} | {f['scenarios']} | {f['collision_rate']:.2f} | "
                      f"{f['success_rate']:.2f} | {f['driving_score']:.1f} | "
-                     f"{f['needless_brakes']} | {f['ncap_points']:.2f} / "
-                     f"{f['ncap_max_points']:.0f} |")
+                     f"{f['needless_brakes']} | {pts} |")
     lines += ["", "## Scenarios", "",
               "| scenario | collided | with | impact km/h | rel. km/h | NCAP | RC | DS | "
               "needless | first alert (GT TTC s) | warning before impact s | end |",
@@ -121,8 +122,10 @@ def _plot(log, path: Path) -> None:
         ax_b.add_patch(MplPolygon(ego.corners(), color="tab:green", alpha=0.8))
         for a in snap.actors:
             col = {"pedestrian": "tab:orange", "cyclist": "tab:red"}.get(a.category, "tab:blue")
-            ax_b.add_patch(MplPolygon(a.corners(), fc=col, ec="k", alpha=0.6,
-                                      lw=2 if a.brake_light else 0.5))
+            ax_b.add_patch(MplPolygon(a.corners(), fc=col, ec="r" if a.brake_light else "k",
+                                      alpha=0.6, lw=2 if a.brake_light else 0.5))
+            if a.category in ("pedestrian", "cyclist"):
+                ax_b.plot([a.x], [a.y], "o", color=col, ms=6)
         for d in log.key_detections:
             ax_b.add_patch(MplPolygon(box_corners(d.x, d.y, d.heading, d.length, d.width),
                                       fill=False, ec="m" if d.false_positive else "k", ls=":"))
