@@ -30,8 +30,6 @@ def _flag_type(annotation: object) -> tuple[type, list[str] | None]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--host", default="127.0.0.1", help="interface to listen on")
-    parser.add_argument("--port", type=int, default=8100, help="port to listen on")
     group = parser.add_argument_group("gateway settings (also DUAL_AEB_GATEWAY_<NAME>)")
     for name, field in GatewaySettings.model_fields.items():
         flag = "--" + name.replace("_", "-")
@@ -58,6 +56,6 @@ def run(args: argparse.Namespace) -> int:
     from .app import create_app
 
     settings = settings_from_args(args)
-    uvicorn.run(create_app(settings), host=args.host, port=args.port,
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port,
                 log_level=settings.log_level, access_log=False)
     return 0

@@ -28,6 +28,9 @@ class GatewaySettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="DUAL_AEB_GATEWAY_", extra="forbid",
                                       frozen=True)
 
+    host: str = Field("127.0.0.1", description="bind address (0.0.0.0 in a container)")
+    port: int = Field(8100, ge=0, le=65535, description="the contract's gateway port")
+
     # upstreams
     rule_url: str = Field("http://127.0.0.1:8101", description="rule service base URL")
     mllm_url: str | None = Field("http://127.0.0.1:8102",

@@ -1,0 +1,164 @@
+"""Start the rule service, the MLLM service and the gateway together, on one machine.
+
+    dual-aeb up                      # 127.0.0.1: gateway 8100, rule 8101, MLLM 8102
+    dual-aeb up --model DIR          # the MLLM serves DIR instead of the embedded tiny model
+    dual-aeb up --no-mllm            # rule path only
+
+Each runs as a child process (`dual-aeb serve ...`); this waits until all three answer
+/readyz, prints their URLs and a curl example, and on Ctrl-C or SIGTERM stops them
+(gateway first, rule service last), each with SIGTERM, then SIGKILL after a grace period.
+If a child dies, the others are stopped and the exit status is 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+__all__ = ["CURL_BODY", "add_arguments", "run"]
+
+PLAN = [{"t": 0.5 * i, "x": 5.0 * i, "y": 0.0} for i in range(1, 7)]
+CURL_BODY = {"stream_id": "car-1", "timestamp": 0.0, "budget_ms": 50, "scene": {
+    "ego": {"speed": 10.0}, "plan": PLAN,
+    "agents": [{"id": "veh-7", "category": "vehicle", "x": 15.0, "y": 0.0, "heading": 0.0,
+                "length": 4.5, "width": 1.8, "attributes": {"color": "black"}}]}}
+
+
+class _Stop(Exception):
+    """Raised by the signal handler in the waiting loop."""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--host", default="127.0.0.1", help="interface of all three")
+    parser.add_argument("--gateway-port", type=int, default=8100)
+    parser.add_argument("--rule-port", type=int, default=8101)
+    parser.add_argument("--mllm-port", type=int, default=8102)
+    parser.add_argument("--model", type=Path, default=None,
+                        help="MLLM model directory (default: the embedded tiny model)")
+    parser.add_argument("--no-mllm", action="store_true",
+                        help="start no MLLM service; the gateway runs the rule path only")
+    parser.add_argument("--log-path", type=Path, default=Path("decisions.jsonl"),
+                        help="the gateway's decision log")
+    parser.add_argument("--ready-timeout-s", type=float, default=300.0,
+                        help="[s] how long to wait for readiness (the first start builds the "
+                        "tiny model)")
+    parser.add_argument("--grace-s", type=float, default=10.0,
+                        help="[s] SIGTERM to SIGKILL on shutdown")
+
+
+def _children(args: argparse.Namespace) -> list[tuple[str, str, list[str]]]:
+    """(name, base URL, command) in start order."""
+    serve = [sys.executable, "-m", "cli.main", "serve"]
+    url = f"http://{args.host}:%d"
+    out = [("rule", url % args.rule_port,
+            [*serve, "rule", "--host", args.host, "--port", str(args.rule_port)])]
+    mllm_url = "" if args.no_mllm else url % args.mllm_port
+    if not args.no_mllm:
+        model = ["--model", str(args.model)] if args.model else []
+        out.append(("mllm", mllm_url, [*serve, "mllm", "--host", args.host, "--port",
+                                       str(args.mllm_port), *model]))
+    out.append(("gateway", url % args.gateway_port,
+                [*serve, "gateway", "--host", args.host, "--port", str(args.gateway_port),
+                 "--rule-url", url % args.rule_port, "--mllm-url", mllm_url,
+                 "--log-path", str(args.log_path)]))
+    return out
+
+
+def _child_setup() -> None:  # pragma: no cover - runs in the child between fork and exec
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG: die with `up`, even after kill -9
+
+
+def _ready(url: str) -> bool:
+    try:
+        with urllib.request.urlopen(url + "/readyz", timeout=1.0) as response:
+            return response.status == 200
+    except (urllib.error.URLError, OSError):
+        return False
+
+
+def _stop(procs: list[tuple[str, subprocess.Popen]], grace_s: float) -> None:
+    for _, proc in reversed(procs):  # gateway first: it stops taking requests
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+    end = time.monotonic() + grace_s
+    for name, proc in reversed(procs):
+        try:
+            proc.wait(timeout=max(0.1, end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            print(f"dual-aeb up: {name} ignored SIGTERM for {grace_s} s; killing it",
+                  file=sys.stderr)
+            proc.kill()
+            proc.wait()
+
+
+def run(args: argparse.Namespace) -> int:
+    def on_signal(signum: int, _frame: object) -> None:
+        raise _Stop(signal.Signals(signum).name)
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    procs: list[tuple[str, subprocess.Popen]] = []
+    status = 0
+    urls: list[tuple[str, str, subprocess.Popen]] = []
+    try:
+        for name, url, command in _children(args):
+            proc = subprocess.Popen(command, preexec_fn=_child_setup, env={**os.environ})
+            procs.append((name, proc))
+            urls.append((name, url, proc))
+            if name == "rule":  # the gateway warms its connections to it at start-up
+                _wait_ready(urls[-1:], args.ready_timeout_s)
+        _wait_ready(urls, args.ready_timeout_s)
+        gateway = urls[-1][1]
+        for name, url, _ in urls:
+            print(f"dual-aeb up: {name:8s} {url}  (docs {url}/docs)")
+        print(f"dual-aeb up: decision log {args.log_path}")
+        print("try:\n  curl -s -X POST " + gateway + "/v1/decide -H 'content-type: "
+              "application/json' -d '" + json.dumps(CURL_BODY, separators=(",", ":")) + "'")
+        print("dual-aeb up: Ctrl-C stops all three", flush=True)
+        while True:
+            for name, proc in procs:
+                if proc.poll() is not None:
+                    print(f"dual-aeb up: {name} exited with {proc.returncode}; stopping",
+                          file=sys.stderr)
+                    return 1
+            time.sleep(0.2)
+    except _Stop as stop:
+        print(f"dual-aeb up: {stop}, stopping", file=sys.stderr, flush=True)
+    except (RuntimeError, TimeoutError) as exc:
+        print(f"dual-aeb up: {exc}", file=sys.stderr)
+        status = 1
+    finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut shutdown
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        _stop(procs, args.grace_s)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return status
+
+
+def _wait_ready(urls: list[tuple[str, str, subprocess.Popen]], timeout_s: float) -> None:
+    end = time.monotonic() + timeout_s
+    waiting = list(urls)
+    while waiting:
+        for item in list(waiting):
+            name, url, proc = item
+            if proc.poll() is not None:
+                raise RuntimeError(f"{name} exited with {proc.returncode} before it was ready")
+            if _ready(url):
+                waiting.remove(item)
+        if waiting and time.monotonic() > end:
+            raise TimeoutError(f"not ready after {timeout_s} s: "
+                               + ", ".join(name for name, _, _ in waiting))
+        if waiting:
+            time.sleep(0.2)

@@ -1,0 +1,77 @@
+"""`dual-aeb up`: children start, become ready, answer, and all stop on Ctrl-C / SIGTERM."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+from gw_helpers import REPO, free_port, wait_ready
+
+from cli.up import CURL_BODY
+
+
+def children_of(pid: int) -> list[int]:
+    path = Path(f"/proc/{pid}/task/{pid}/children")
+    return [int(p) for p in path.read_text().split()] if path.exists() else []
+
+
+def alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def run_up(tmp_path: Path, *extra: str, stop: signal.Signals, timeout_s: float) -> None:
+    ports = {"gateway": free_port(), "rule": free_port(), "mllm": free_port()}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cli.main", "up", "--gateway-port", str(ports["gateway"]),
+         "--rule-port", str(ports["rule"]), "--mllm-port", str(ports["mllm"]),
+         "--log-path", str(tmp_path / "d.jsonl"), "--ready-timeout-s", str(timeout_s), *extra],
+        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL, text=True)
+    try:
+        gateway = f"http://127.0.0.1:{ports['gateway']}"
+        wait_ready(gateway, proc, timeout_s=timeout_s)
+        lines = []
+        while not lines or "Ctrl-C" not in lines[-1]:  # printed once all are ready
+            lines.append(proc.stdout.readline())  # type: ignore[union-attr]
+            assert lines[-1], "up ended before it printed its URLs"
+        text = "".join(lines)
+        assert gateway in text and "curl -s -X POST" in text
+        answer = httpx.post(gateway + "/v1/decide", json=CURL_BODY, timeout=10).json()
+        assert answer["action"] in ("emergency_braking", "early_warning")
+        assert answer["rule"]["critical_agent_id"] == "veh-7"
+        kids = children_of(proc.pid)
+        assert len(kids) == (2 if "--no-mllm" in extra else 3)
+        proc.send_signal(stop)
+        assert proc.wait(timeout=20) == 0
+        deadline = time.monotonic() + 5
+        while any(alive(k) for k in kids) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not any(alive(k) for k in kids)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        if proc.stdout is not None:
+            proc.stdout.close()
+
+
+def test_up_rule_path_only_stops_on_ctrl_c(tmp_path: Path) -> None:
+    run_up(tmp_path, "--no-mllm", stop=signal.SIGINT, timeout_s=40)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("torch") is None
+                    or not (REPO / "services" / "mllm_aeb" / "app.py").exists(),
+                    reason="the MLLM service needs torch")
+def test_up_all_three_stops_on_sigterm(tmp_path: Path) -> None:
+    run_up(tmp_path, stop=signal.SIGTERM, timeout_s=120)
