@@ -62,8 +62,9 @@ def make_decider(args: argparse.Namespace):
     if args.config == "rule":
         from .deciders import RuleDecider
         return RuleDecider()
-    from .dual import DualDecider, InProcessMllm
     import proto
+
+    from .dual import DualDecider, InProcessMllm
     mllm = InProcessMllm(args.model, mode=proto.Mode(args.mllm_mode))
     return DualDecider(mllm.infer, mllm_interval_s=args.mllm_interval,
                        mllm_latency_s=args.mllm_latency, mllm_only=args.config == "mllm")

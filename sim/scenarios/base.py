@@ -9,8 +9,18 @@ from typing import Any
 
 import numpy as np
 
-from sim.world import (Actor, BicycleParams, BicycleState, KinematicBicycle, PathFollower,
-                       Road, ScriptedSpeed, Snapshot, Static, World)
+from sim.world import (
+    Actor,
+    BicycleParams,
+    BicycleState,
+    KinematicBicycle,
+    PathFollower,
+    Road,
+    ScriptedSpeed,
+    Snapshot,
+    Static,
+    World,
+)
 
 __all__ = ["EGO_PARAMS", "Scenario", "Setup", "kmh", "pedestrian", "vehicle"]
 

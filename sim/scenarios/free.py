@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim.world import (BicycleState, IDMDriver, IDMParams, Intersection, Road, TrafficLight)
+from sim.world import BicycleState, IDMDriver, IDMParams, Intersection, Road, TrafficLight
 
 from .base import Scenario, Setup, kmh, pedestrian, vehicle
 

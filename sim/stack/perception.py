@@ -96,7 +96,8 @@ class Perception:
         rel = np.array([[a.x - ego.x, a.y - ego.y] for a in actors])  # (n, 2)
         lon = rel[:, 0] * c + rel[:, 1] * s
         lat = -rel[:, 0] * s + rel[:, 1] * c
-        in_range = (lon < cfg.range_m) & (lon > -cfg.rear_range_m) & (np.abs(lat) < cfg.side_range_m)
+        in_range = ((lon < cfg.range_m) & (lon > -cfg.rear_range_m)
+                    & (np.abs(lat) < cfg.side_range_m))
         occluder_idcs = [i for i, a in enumerate(actors) if a.occludes]
         if not occluder_idcs or not in_range.any():
             return in_range

@@ -66,7 +66,8 @@ class Planner:
         self._seen_moving: set[str] = set()
 
     def _in_lane(self, d: Detection, extra: float = 0.0) -> bool:
-        return abs(d.y - self.lane_y) < self.lane_width / 2 + d.width / 2 - self.config.lane_margin + extra
+        half = self.lane_width / 2 + d.width / 2 - self.config.lane_margin + extra
+        return abs(d.y - self.lane_y) < half
 
     def plan(self, ego: EgoState, detections: list[Detection], light_state: str | None = None,
              stop_line_x: float | None = None) -> PlanOutput:
@@ -107,7 +108,8 @@ class Planner:
         return PlanOutput(accel, steer, self._rollout(ego, accel), lead.id if lead else None,
                           reason)
 
-    def _rollout(self, ego: EgoState, accel: float) -> tuple[tuple[float, float, float, float], ...]:
+    def _rollout(self, ego: EgoState,
+                 accel: float) -> tuple[tuple[float, float, float, float], ...]:
         """Waypoints of the ego's centre at constant `accel`, converging on the lane centre."""
         cfg = self.config
         pts = []

@@ -1,7 +1,16 @@
 """The simulated world: road, ego dynamics, car following, actors; no rendering here."""
 
-from .actors import (COLORS, Actor, ActorState, IDMDriver, PathFollower, ScriptedSpeed, SpeedEvent,
-                     Static, box_corners)
+from .actors import (
+                     COLORS,
+                     Actor,
+                     ActorState,
+                     IDMDriver,
+                     PathFollower,
+                     ScriptedSpeed,
+                     SpeedEvent,
+                     Static,
+                     box_corners,
+)
 from .dynamics import BicycleParams, BicycleState, KinematicBicycle, braking_distance
 from .idm import IDMParams, idm_accel
 from .road import Intersection, Lane, Road, TrafficLight

@@ -19,8 +19,8 @@ from .idm import IDMParams, idm_accel
 if TYPE_CHECKING:
     from .world import World
 
-__all__ = ["COLORS", "Actor", "ActorState", "Behaviour", "IDMDriver", "PathFollower", "ScriptedSpeed",
-           "Static", "SpeedEvent"]
+__all__ = ["COLORS", "Actor", "ActorState", "Behaviour", "IDMDriver", "PathFollower",
+           "ScriptedSpeed", "SpeedEvent", "Static"]
 
 # paint colours by name: the name goes into the AEB-Prompt, the RGB into the renderer
 COLORS: dict[str, tuple[int, int, int]] = {

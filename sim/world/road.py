@@ -175,7 +175,8 @@ class Road:
                     out.append(("marking", _rect(xs, xs + 3.0, y - hw, y + hw)))
         j = self.intersection
         if j is not None:
-            for cx0, cx1 in (j.crosswalk_x, (2 * j.x - j.crosswalk_x[1], 2 * j.x - j.crosswalk_x[0])):
+            far = (2 * j.x - j.crosswalk_x[1], 2 * j.x - j.crosswalk_x[0])
+            for cx0, cx1 in (j.crosswalk_x, far):
                 for ys in np.arange(self.y_right_edge, self.y_left_edge - 0.3, 1.0):
                     out.append(("marking", _rect(cx0, cx1, ys + 0.25, ys + 0.75)))
             out.append(("marking", _rect(j.stop_line_x - 0.4, j.stop_line_x,

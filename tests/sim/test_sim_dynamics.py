@@ -6,8 +6,7 @@ import math
 
 import pytest
 
-from sim.world import (BicycleParams, BicycleState, KinematicBicycle, braking_distance,
-                       idm_accel)
+from sim.world import BicycleParams, BicycleState, KinematicBicycle, braking_distance, idm_accel
 
 DT = 0.05
 

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from sim.metrics import (NCAP_POINTS, driving_score, emergency_onsets, ncap_colour,
-                         route_completion)
+from sim.metrics import NCAP_POINTS, driving_score, emergency_onsets, ncap_colour, route_completion
 
 
 @pytest.mark.parametrize(("speed", "rel", "colour"), [
