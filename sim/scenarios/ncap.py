@@ -71,7 +71,7 @@ def _ccrb(sc: Scenario) -> Setup:
     # the test holds the headway: the planner's time gap is set so that it is its equilibrium
     stop_x = EGO_FRONT + gap + v * ev.t + v * v / (2 * sc.params["decel"])  # target stops here
     return Setup(Road(), [tgt], BicycleState(speed=v), v, route_length=stop_x + 20.0,
-                 time_limit=12.0, time_headway=max(0.5, (gap - 2.0) / v), conflict_x=stop_x,
+                 time_limit=20.0, time_headway=max(0.5, (gap - 2.0) / v), conflict_x=stop_x,
                  done=_target_stopped)
 
 
