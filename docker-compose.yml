@@ -1,0 +1,106 @@
+# Dual-AEB on one edge box: the rule service, the MLLM service and the gateway.
+#
+#   docker compose up -d                        # CPU: rule 8101, MLLM 8102, gateway 8100
+#   docker compose --profile jetson up -d rule mllm-jetson gateway     # on a Jetson (Orin)
+#
+# Configuration is by environment: DUAL_AEB_RULE_*, DUAL_AEB_MLLM_*, DUAL_AEB_GATEWAY_*
+# (every settings field of each service; see docs/gateway.md for the gateway's).
+# Published ports bind to ${DUAL_AEB_BIND:-127.0.0.1}; set DUAL_AEB_BIND=0.0.0.0 to serve
+# the AD stack on another host. The light images (rule, gateway) carry no torch.
+
+x-healthcheck: &healthcheck
+  interval: 10s
+  timeout: 3s
+  retries: 3
+
+services:
+  rule:
+    build:
+      context: .
+      dockerfile: docker/rule.Dockerfile
+    image: dual-aeb/rule:0.1.0
+    environment:
+      DUAL_AEB_RULE_HOST: 0.0.0.0
+      DUAL_AEB_RULE_PORT: "8101"
+    ports:
+      - "${DUAL_AEB_BIND:-127.0.0.1}:8101:8101"
+    healthcheck:
+      <<: *healthcheck
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8101/readyz', timeout=2)"]
+      start_period: 10s
+    restart: unless-stopped
+
+  mllm:
+    build:
+      context: .
+      dockerfile: docker/mllm.Dockerfile
+    image: dual-aeb/mllm:0.1.0
+    environment:
+      DUAL_AEB_MLLM_HOST: 0.0.0.0
+      DUAL_AEB_MLLM_PORT: "8102"
+      DUAL_AEB_MLLM_CACHE_DIR: /var/cache/dual-aeb
+    volumes:
+      - mllm-cache:/var/cache/dual-aeb
+    ports:
+      - "${DUAL_AEB_BIND:-127.0.0.1}:8102:8102"
+    healthcheck:
+      <<: *healthcheck
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8102/readyz', timeout=2)"]
+      start_period: 300s  # the first start builds the embedded tiny model
+    restart: unless-stopped
+
+  mllm-jetson:
+    profiles: ["jetson"]
+    build:
+      context: .
+      dockerfile: docker/mllm-jetson.Dockerfile
+    image: dual-aeb/mllm-jetson:0.1.0
+    runtime: nvidia
+    environment:
+      DUAL_AEB_MLLM_HOST: 0.0.0.0
+      DUAL_AEB_MLLM_PORT: "8102"
+      DUAL_AEB_MLLM_CACHE_DIR: /var/cache/dual-aeb
+      NVIDIA_VISIBLE_DEVICES: all
+      NVIDIA_DRIVER_CAPABILITIES: compute,utility
+    volumes:
+      - mllm-cache:/var/cache/dual-aeb
+    ports:
+      - "${DUAL_AEB_BIND:-127.0.0.1}:8102:8102"
+    networks:
+      default:
+        aliases: [mllm]  # the gateway's http://mllm:8102 reaches it when `mllm` is not started
+    healthcheck:
+      <<: *healthcheck
+      test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8102/readyz', timeout=2)"]
+      start_period: 600s
+    restart: unless-stopped
+
+  gateway:
+    build:
+      context: .
+      dockerfile: docker/gateway.Dockerfile
+    image: dual-aeb/gateway:0.1.0
+    environment:
+      DUAL_AEB_GATEWAY_HOST: 0.0.0.0
+      DUAL_AEB_GATEWAY_PORT: "8100"
+      DUAL_AEB_GATEWAY_RULE_URL: http://rule:8101
+      DUAL_AEB_GATEWAY_MLLM_URL: http://mllm:8102
+      DUAL_AEB_GATEWAY_LOG_PATH: /var/lib/dual-aeb/decisions.jsonl
+      DUAL_AEB_GATEWAY_BUDGET_MS: "${DUAL_AEB_GATEWAY_BUDGET_MS:-50}"
+      DUAL_AEB_GATEWAY_HARD_BRAKE_FLOOR_S: "${DUAL_AEB_GATEWAY_HARD_BRAKE_FLOOR_S:-1.0}"
+    volumes:
+      - decisions:/var/lib/dual-aeb
+    ports:
+      - "${DUAL_AEB_BIND:-127.0.0.1}:8100:8100"
+    depends_on:
+      rule:
+        condition: service_healthy  # the MLLM is not waited for: the gateway answers without it
+    healthcheck:
+      <<: *healthcheck
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8100/readyz', timeout=2)"]
+      start_period: 10s
+    restart: unless-stopped
+
+volumes:
+  mllm-cache:
+  decisions:

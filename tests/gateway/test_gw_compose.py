@@ -1,0 +1,102 @@
+"""docker-compose.yml and the Dockerfiles: services, ports, healthchecks, light images."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import tomllib
+from pathlib import Path
+
+import pytest
+import yaml
+from gw_helpers import REPO
+
+from gateway.config import GatewaySettings
+
+COMPOSE = REPO / "docker-compose.yml"
+PORTS = {"gateway": 8100, "rule": 8101, "mllm": 8102}
+
+
+@pytest.fixture(scope="module")
+def services() -> dict:
+    return yaml.safe_load(COMPOSE.read_text())["services"]
+
+
+def dockerfile(service: dict) -> str:
+    path = REPO / service["build"]["context"] / service["build"]["dockerfile"]
+    assert path.is_file(), path
+    return path.read_text()
+
+
+def test_three_services_ports_and_readyz_healthchecks(services: dict) -> None:
+    for name, port in PORTS.items():
+        service = services[name]
+        assert "profiles" not in service, f"{name} must start by default"
+        assert any(str(p).endswith(f":{port}:{port}") for p in service["ports"]), name
+        check = " ".join(service["healthcheck"]["test"])
+        assert f"127.0.0.1:{port}/readyz" in check, name
+        assert f"EXPOSE {port}" in dockerfile(service)
+        assert "/readyz" in dockerfile(service)  # the image's own HEALTHCHECK
+
+
+def test_light_images_do_not_pull_torch(services: dict) -> None:
+    for name in ("rule", "gateway"):
+        text = dockerfile(services[name])
+        instructions = "\n".join(line for line in text.splitlines()
+                                 if not line.lstrip().startswith("#"))
+        # the only torch is the build's check that none came in
+        assert "torch" not in instructions.replace("find_spec('torch')", ""), name
+        assert "[mllm]" not in text and "pip install ." in text, name
+    # and `pip install .` itself pulls neither
+    base = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]
+    assert not [d for d in base if d.startswith(("torch", "transformers"))]
+    mllm = dockerfile(services["mllm"])
+    assert 'pip install ".[mllm]"' in mllm and "torch==" in mllm
+
+
+def test_jetson_profile(services: dict) -> None:
+    jetson = services["mllm-jetson"]
+    assert jetson["profiles"] == ["jetson"] and jetson["runtime"] == "nvidia"
+    assert "mllm" in jetson["networks"]["default"]["aliases"]
+    text = dockerfile(jetson)
+    assert "ARG BASE_IMAGE=" in text and "igpu" in text and "FROM ${BASE_IMAGE}" in text
+    assert "--no-deps ." in text  # keeps the base image's torch
+
+
+def test_configuration_by_environment_is_valid(services: dict,
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    env = services["gateway"]["environment"]
+    assert env["DUAL_AEB_GATEWAY_RULE_URL"] == "http://rule:8101"
+    assert env["DUAL_AEB_GATEWAY_MLLM_URL"] == "http://mllm:8102"
+    assert services["gateway"]["depends_on"]["rule"]["condition"] == "service_healthy"
+    for key, value in env.items():
+        monkeypatch.setenv(key, str(value).replace("${DUAL_AEB_GATEWAY_BUDGET_MS:-50}", "50")
+                           .replace("${DUAL_AEB_GATEWAY_HARD_BRAKE_FLOOR_S:-1.0}", "1.0"))
+    settings = GatewaySettings()  # every variable names a field, every value parses
+    assert (settings.host, settings.port, settings.rule_url) == ("0.0.0.0", 8100,
+                                                                 "http://rule:8101")
+    for name, module, cls in (("rule", "services.rule_aeb.settings", "RuleServiceSettings"),
+                              ("mllm", "services.mllm_aeb.config", "MLLMSettings")):
+        settings_cls = getattr(pytest.importorskip(module), cls)
+        for key, value in services[name]["environment"].items():
+            monkeypatch.setenv(key, str(value))
+        loaded = settings_cls()
+        assert (loaded.host, loaded.port) == ("0.0.0.0", PORTS[name])
+
+
+@pytest.mark.skipif(shutil.which("docker-compose") is None,
+                    reason="Debian's docker-compose (v1) is not installed")
+def test_docker_compose_config_validates() -> None:
+    for extra in ([], ["--profile", "jetson"]):
+        done = subprocess.run(["docker-compose", "-f", str(COMPOSE), *extra, "config"],
+                              capture_output=True, text=True, timeout=60, cwd=REPO)
+        assert done.returncode == 0, done.stderr
+        normalised = yaml.safe_load(done.stdout)["services"]
+        assert {n for n, s in normalised.items() if "healthcheck" in s} >= set(PORTS)
+
+
+def test_dockerfiles_exist_for_every_image() -> None:
+    names = sorted(p.name for p in (REPO / "docker").glob("*.Dockerfile"))
+    assert names == ["gateway.Dockerfile", "mllm-jetson.Dockerfile", "mllm.Dockerfile",
+                     "rule.Dockerfile"]
+    assert Path(REPO / "docker-compose.yml").is_file()
