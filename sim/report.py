@@ -103,8 +103,8 @@ def _plot(log, path: Path) -> None:
 
     from sim.world import box_corners
 
-    fig, (ax_t, ax_b) = plt.subplots(1, 2, figsize=(11, 3.4), dpi=72,
-                                     gridspec_kw={"width_ratios": [1.2, 1]})
+    fig, (ax_t, ax_b, ax_c) = plt.subplots(1, 3, figsize=(14, 3.4), dpi=72,
+                                           gridspec_kw={"width_ratios": [1.2, 1, 0.62]})
     t = log.t
     ax_t.plot(t, [v * 3.6 for v in log.speed], color="k", lw=1.5, label="ego speed")
     for d0, d1 in zip(log.decisions, log.decisions[1:] + [None], strict=False):
@@ -139,6 +139,11 @@ def _plot(log, path: Path) -> None:
         ax_b.axhline(1.75, color="grey", lw=0.5, ls="--")
         ax_b.set_aspect("equal")
         ax_b.set_title(f"bird's-eye at t = {snap.t:.1f} s (dotted: perceived)", fontsize=9)
+        if log.road is not None:
+            from sim.render import FrontCamera
+            ax_c.imshow(FrontCamera(256, 256).render(log.road, snap))
+            ax_c.set_title("front camera", fontsize=9)
+    ax_c.axis("off")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

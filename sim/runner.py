@@ -90,6 +90,7 @@ class ScenarioLog:
     key_plan: tuple[tuple[float, float, float, float], ...] = ()
     key_frame_png: bytes | None = None
     wall_s: float = 0.0
+    road: object = None  # the scenario's Road (for rendering the key frame in the report)
 
 
 def ground_truth_ttc(snap: Snapshot, horizon: float = 3.0, dt: float = 0.1,
@@ -139,7 +140,7 @@ def run_scenario(scenario: Scenario, decider: Decider | None, config: RunnerConf
         planner_cfg = planner_cfg.model_copy(update={"idm": planner_cfg.idm.model_copy(
             update={"time_headway": setup.time_headway})})
     planner = Planner(setup.cruise_speed, setup.lane_y, config=planner_cfg)
-    log = ScenarioLog(scenario, config_name, setup.route_length)
+    log = ScenarioLog(scenario, config_name, setup.route_length, road=setup.road)
     steps_per_tick = max(1, int(round(cfg.world_hz / cfg.decision_hz)))
     lag_steps = int(round(cfg.perception.latency_s / dt))
     history: list[Snapshot] = []
