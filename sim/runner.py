@@ -27,7 +27,7 @@ from pydantic import BaseModel, ConfigDict, Field
 import proto
 from sim.scenarios.base import Scenario
 from sim.stack import Detection, Perception, PerceptionConfig, Planner, PlannerConfig, to_scene
-from sim.world import Collision, Snapshot, box_corners
+from sim.world import Collision, Snapshot
 
 from .deciders import Decider
 
@@ -93,6 +93,15 @@ class ScenarioLog:
     road: object = None  # the scenario's Road (for rendering the key frame in the report)
 
 
+def _boxes(x: np.ndarray, y: np.ndarray, heading: np.ndarray, length: np.ndarray,
+           width: np.ndarray) -> np.ndarray:
+    """(..., 4, 2) corners of oriented boxes (batched `box_corners`)."""
+    c, s = np.cos(heading)[..., None], np.sin(heading)[..., None]
+    lx = np.array([-0.5, 0.5, 0.5, -0.5]) * length[..., None]  # (..., 4)
+    ly = np.array([-0.5, -0.5, 0.5, 0.5]) * width[..., None]
+    return np.stack([x[..., None] + lx * c - ly * s, y[..., None] + lx * s + ly * c], axis=-1)
+
+
 def ground_truth_ttc(snap: Snapshot, horizon: float = 3.0, dt: float = 0.1,
                      plan: tuple[tuple[float, float, float, float], ...] = ()) -> float | None:
     """[s] first ground-truth contact within `horizon`, None if none: the ego holding its
@@ -112,14 +121,17 @@ def ground_truth_ttc(snap: Snapshot, horizon: float = 3.0, dt: float = 0.1,
         pt = np.array([0.0] + [p[0] for p in plan])
         paths.append(np.column_stack([np.interp(times, pt, [ego.x] + [p[1] for p in plan]),
                                       np.interp(times, pt, [ego.y] + [p[2] for p in plan])]))
-    actor_polys = np.stack([shapely.polygons([box_corners(a.x + a.velocity[0] * t,
-                                                          a.y + a.velocity[1] * t, a.heading,
-                                                          a.length, a.width) for t in times])
-                            for a in near])  # (n_near, n_t)
+    st = np.array([[a.x, a.y, *a.velocity, a.heading, a.length, a.width] for a in near])
+    ax = st[:, None, 0] + st[:, None, 2] * times[None, :]  # (n_near, n_t)
+    ay = st[:, None, 1] + st[:, None, 3] * times[None, :]
+    full = np.ones_like(ax)
+    actor_polys = shapely.polygons(_boxes(ax, ay, st[:, None, 4] * full, st[:, None, 5] * full,
+                                          st[:, None, 6] * full))  # (n_near, n_t)
     first = None
     for xy in paths:  # (n_t, 2)
-        ego_polys = shapely.polygons([box_corners(x, y, ego.heading, ego.length, ego.width)
-                                      for x, y in xy])  # (n_t,)
+        one = np.ones(len(times))
+        ego_polys = shapely.polygons(_boxes(xy[:, 0], xy[:, 1], ego.heading * one,
+                                            ego.length * one, ego.width * one))  # (n_t,)
         cols = np.flatnonzero(shapely.intersects(ego_polys[None, :], actor_polys).any(axis=0))
         if len(cols) and (first is None or times[cols[0]] < first):
             first = float(times[cols[0]])
