@@ -44,6 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frame-size", type=int, default=384, help="[px] square frames")
     parser.add_argument("--budget-ms", type=float, default=None,
                         help="per-request budget sent to the gateway")
+    parser.add_argument("--realtime", action="store_true",
+                        help="pace the simulation to the wall clock (use with --gateway-url and "
+                        "an MLLM: otherwise its latency is compressed)")
     parser.add_argument("--no-plots", action="store_true")
     parser.add_argument("--no-progress", action="store_true")
 
@@ -88,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     decider = make_decider(args)
     cfg = RunnerConfig(decision_hz=args.decision_hz, frame_width=args.frame_size,
-                       frame_height=args.frame_size)
+                       frame_height=args.frame_size, realtime=args.realtime)
     rows, logs = [], []
     t0 = time.perf_counter()
     try:
@@ -104,7 +107,8 @@ def run(args: argparse.Namespace) -> int:
             else "in-process", "mllm_interval_s": args.mllm_interval,
             "mllm_latency_s": args.mllm_latency, "mllm_mode": args.mllm_mode,
             "seed": args.seed,
-            "decision_hz": args.decision_hz, "wall_s": round(time.perf_counter() - t0, 2)}
+            "decision_hz": args.decision_hz, "realtime": args.realtime,
+            "wall_s": round(time.perf_counter() - t0, 2)}
     report = write_report(args.out, rows, logs, suite=args.suite, config=args.config,
                           meta=meta, plots=not args.no_plots)
     s = report["summary"]

@@ -51,6 +51,8 @@ class RunnerConfig(BaseModel):
     hazard_horizon: float = Field(3.0, gt=0, description="[s] ground-truth hazard look-ahead")
     perception: PerceptionConfig = Field(default_factory=PerceptionConfig)
     planner: PlannerConfig = Field(default_factory=PlannerConfig)
+    realtime: bool = Field(False, description="pace the simulated clock to the wall clock "
+                           "(over HTTP, so the MLLM's latency means what it would on the road)")
     keep_frames: bool = Field(False, description="keep the key frame's PNG in the log")
 
 
@@ -174,6 +176,10 @@ def run_scenario(scenario: Scenario, decider: Decider | None, config: RunnerConf
         if len(history) > lag_steps + 1:
             history.pop(0)
         if step % steps_per_tick == 0 and not cfg.open_loop:
+            if cfg.realtime:
+                ahead = world.t - (time.perf_counter() - t_wall)
+                if ahead > 0:
+                    time.sleep(ahead)
             seen = perception.observe(history[0])
             light_state = light.state_at(world.t) if light else None
             plan = planner.plan(snap.ego, seen, light_state,
