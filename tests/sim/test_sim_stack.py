@@ -87,3 +87,9 @@ def test_scene_is_in_the_ego_frame() -> None:
     assert scene.agents[0].x == pytest.approx(20.0) and scene.agents[0].y == pytest.approx(0.5)
     assert scene.agents[0].attributes.color == "red"
     assert len(scene.plan) == 6 and scene.plan[0].x > 0.0
+
+
+def test_public_surface() -> None:
+    import sim
+    for name in sim.__all__:
+        assert getattr(sim, name) is not None, name
