@@ -9,10 +9,11 @@ The 0.5B is llava-onevision-qwen2-0.5b-ov's architecture built from its config
 so nothing is downloaded. Random weights rarely emit a stop token, so every round decodes the
 full --max-new-tokens: the decoding modes are timed at their cap (a worst case).
 
-Timed: `ModelRunner.run_batch` (frames already decoded; no HTTP), median over --repeats after
---warmup runs, per (mode, batch size). Reported: batch latency, throughput (requests/s),
-prefill tokens (first forward, per request, video placeholders included), tokens fed in all,
-and the ratio full : decision : signal at each batch size.
+Timed: `ModelRunner.run_batch` (frames already decoded; no HTTP), per (mode, batch size), the
+median (or, with --stat min, the minimum) over --repeats after --warmup runs; cells run
+interleaved. Reported: batch latency, throughput (requests/s), prefill tokens (first forward,
+per request, video placeholders included), tokens fed in all, the throughput gain over batch 1
+and the latency ratio to signal at each batch size.
 """
 
 from __future__ import annotations
@@ -72,30 +73,39 @@ def bench_arch(arch: str, args: argparse.Namespace) -> list[dict]:
     pixels = [rng.standard_normal((args.frames, 3, prep.height, prep.width)).astype(np.float32)
               for _ in range(max_b)]
     sync = torch.cuda.synchronize if runner.device.type == "cuda" else (lambda: None)
-    rows = []
-    for mode in [Mode(m) for m in args.modes]:
-        for batch in args.batch_sizes:
-            jobs = [Job(pixels[i], PROMPT, mode) for i in range(batch)]
-            for _ in range(args.warmup):
-                runner.run_batch(jobs)
-            times = []
-            for _ in range(args.repeats):
-                sync()
-                t = time.perf_counter()
-                results = runner.run_batch(jobs)
-                sync()
-                times.append(time.perf_counter() - t)
-            latency = statistics.median(times)
-            row = {"arch": arch, "model": model.name, "mode": mode.value, "batch": batch,
-                   "frames": args.frames, "max_new_tokens": args.max_new_tokens,
-                   "latency_ms": latency * 1000, "throughput_rps": batch / latency,
-                   "prefill_tokens": results[0].prefill_tokens,
-                   "fed_tokens": results[0].fed_tokens, "device": _machine(runner.device),
-                   "dtype": str(runner.dtype).removeprefix("torch.")}
-            rows.append(row)
-            print(f"[{arch}] {mode.value:8s} b={batch}: {row['latency_ms']:9.1f} ms  "
-                  f"{row['throughput_rps']:8.2f} req/s  prefill {row['prefill_tokens']}",
+    modes = [Mode(m) for m in args.modes]
+    cells = [(mode, batch) for batch in args.batch_sizes for mode in modes]
+    jobs = {(mode, b): [Job(pixels[i], PROMPT, mode) for i in range(b)] for mode, b in cells}
+    for cell in cells:
+        for _ in range(args.warmup):
+            runner.run_batch(jobs[cell])
+    times: dict[tuple, list[float]] = {cell: [] for cell in cells}
+    results = {}
+    # Interleaved (repeat -> batch -> mode): load from other processes on a shared machine
+    # then hits every mode alike instead of one cell.
+    for _ in range(args.repeats):
+        for cell in cells:
+            sync()
+            t = time.perf_counter()
+            results[cell] = runner.run_batch(jobs[cell])
+            sync()
+            times[cell].append(time.perf_counter() - t)
+            print(f"[{arch}] {cell[0].value:8s} b={cell[1]}: {times[cell][-1] * 1000:9.1f} ms",
                   file=sys.stderr, flush=True)
+    rows = []
+    for mode, batch in cells:
+        ts = times[(mode, batch)]
+        latency = min(ts) if args.stat == "min" else statistics.median(ts)
+        first = results[(mode, batch)][0]
+        rows.append({"arch": arch, "model": model.name, "mode": mode.value, "batch": batch,
+                     "frames": args.frames, "max_new_tokens": args.max_new_tokens,
+                     "latency_ms": latency * 1000, "throughput_rps": batch / latency,
+                     "stat": args.stat, "repeats": len(ts),
+                     "all_ms": [round(t * 1000, 2) for t in ts],
+                     "prefill_tokens": first.prefill_tokens, "fed_tokens": first.fed_tokens,
+                     "device": _machine(runner.device),
+                     "dtype": str(runner.dtype).removeprefix("torch.")})
+    rows.sort(key=lambda r: (args.modes.index(r["mode"]), r["batch"]))
     del model, runner
     if torch.cuda.is_available():
         torch.cuda.empty_cache()
@@ -133,6 +143,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-new-tokens", type=int, default=32, help="cap per round")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--warmup", type=int, default=1)
+    parser.add_argument("--stat", choices=["median", "min"], default="median",
+                        help="min suits a shared machine (other load only adds time)")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: keep)")
     parser.add_argument("--json", type=Path, help="also write the rows here")
     args = parser.parse_args(argv)

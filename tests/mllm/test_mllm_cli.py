@@ -32,14 +32,16 @@ def test_the_cli_imports_no_torch():
     subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True)
 
 
-def test_build_tiny_model_command(tmp_path, tiny_dir, capsys):
+def _digest(d: Path) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in d.iterdir()}
+
+
+def test_build_tiny_model_command(tmp_path, tiny_dir):
     assert main(["build-tiny-model", "--out", str(tmp_path / "m")]) == 0
-    digest = lambda d: {p.name: hashlib.sha256(p.read_bytes()).hexdigest()  # noqa: E731
-                        for p in d.iterdir()}
-    assert digest(tmp_path / "m") == digest(tiny_dir)
+    assert _digest(tmp_path / "m") == _digest(tiny_dir)
 
 
-def test_serve_mllm_without_model_builds_the_tiny_one_into_the_cache(tmp_path):
+def test_serve_mllm_without_model_builds_the_tiny_one_into_the_cache(tmp_path, tiny_dir):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -64,7 +66,7 @@ def test_serve_mllm_without_model_builds_the_tiny_one_into_the_cache(tmp_path):
             "stream_id": "c", "frames": make_frames(2, 1), "mode": "full"})
         assert r.status_code == 200, r.text
         assert r.json()["model"] == "tiny-dual-aeb"
-        assert (cache / "model.safetensors").exists()
+        assert _digest(cache) == _digest(tiny_dir)  # another process built the same bytes
     finally:
         proc.terminate()
         proc.wait(timeout=30)
