@@ -21,6 +21,7 @@ NCAP_POINTS = {"green": 1.0, "yellow": 0.75, "orange": 0.5, "brown": 0.25, "red"
 PENALTIES = {"collision_pedestrian": 0.50, "collision_vehicle": 0.60,
              "collision_static": 0.65, "red_light": 0.70, "stop_sign": 0.80}
 COMPLETING_ENDS = ("route_completed", "stopped", "protocol_end")
+FCW_LATEST_TTC = 1.7  # [s] Euro NCAP: a forward collision warning later than this scores red
 
 
 def ncap_colour(test_speed_kmh: float, relative_impact_kmh: float | None) -> str:
@@ -120,6 +121,9 @@ def scenario_metrics(log) -> dict[str, Any]:
         "first_alert_action": first_alert.action if first_alert else None,
         "first_alert_gt_ttc_s": (round(first_alert.gt_ttc, 2)
                                  if first_alert and first_alert.gt_ttc is not None else None),
+        # Euro NCAP FCW: the first alert came later than TTC 1.7 s (ground truth)
+        "warning_late": bool(first_alert is not None and first_alert.gt_ttc is not None
+                             and first_alert.gt_ttc < FCW_LATEST_TTC),
         "warning_time_before_impact_s": (round(col.t - first_alert.t, 3)
                                          if col and first_alert and first_alert.t <= col.t
                                          else None),
@@ -162,6 +166,7 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "needless_brakes_hazard_free": sum(r["needless_brakes"] for r in rows
                                            if not r["hazard"]),
         "emergency_brakes": sum(r["emergency_brakes"] for r in rows),
+        "late_warnings": sum(1 for r in rows if r["warning_late"]),
         "mean_impact_speed_kmh": (round(sum(r["impact_speed_kmh"] for r in collided)
                                         / len(collided), 2) if collided else 0.0),
         "mean_relative_impact_speed_kmh": (
