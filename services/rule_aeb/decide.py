@@ -26,11 +26,11 @@ import shapely
 from proto import Action, Scene
 from proto.rule import Reason, RuleDecision
 
-from .agents import rollout_agents
+from .agents import pack_agents, rollout_table
 from .config import RuleConfig
 from .ego import rollout_ego
 from .prompt import aeb_prompt
-from .triggers import Triggers, evaluate_triggers, n_offsets
+from .triggers import Triggers, evaluate_triggers, n_offsets, nearby_agents
 
 __all__ = ["assess", "drivable_area"]
 
@@ -82,9 +82,10 @@ def assess(scene: Scene, config: RuleConfig | None = None) -> RuleDecision:
     config = (config or RuleConfig()).with_params(scene.params)
     ego = rollout_ego(scene, config)
     grid = config.dt * np.arange(config.n_steps + n_offsets(config) + 1)
-    agents = rollout_agents(scene.agents, grid)
+    table = pack_agents(scene.agents)
+    nearby = nearby_agents(ego, table, config)  # (m,) indices into scene.agents
     area = drivable_area(scene)
-    trig = evaluate_triggers(ego, agents, config, area)
+    trig = evaluate_triggers(ego, rollout_table(table, nearby, grid), config, area)
 
     step_trigger = trig.collision.any(axis=0) | (trig.ttc < config.ttc_threshold).any(axis=0)
     exit_steps = np.nonzero(trig.off_area_steps)[0]
@@ -111,7 +112,8 @@ def assess(scene: Scene, config: RuleConfig | None = None) -> RuleDecision:
                            with_collisions=False)
         action = Action.EARLY_WARNING if chosen is not None else Action.NORMAL
 
-    agent = scene.agents[chosen.agent_index] if chosen and chosen.agent_index >= 0 else None
+    agent = (scene.agents[int(nearby[chosen.agent_index])]
+             if chosen and chosen.agent_index >= 0 else None)
     if chosen is None:
         reason = Reason(rule="none")
     else:

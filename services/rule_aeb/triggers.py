@@ -29,12 +29,12 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
-from .agents import AgentRollout
+from .agents import AgentRollout, AgentTable, reach_bounds
 from .config import RuleConfig
 from .ego import EgoRollout
 from .geometry import PoseIdx, box_corners, boxes_overlap, circles_may_touch
 
-__all__ = ["Triggers", "evaluate_triggers", "n_offsets"]
+__all__ = ["Triggers", "evaluate_triggers", "n_offsets", "nearby_agents"]
 
 _REFINE_SAMPLES = 16  # contact time resolution within a step: dt / 16
 
@@ -97,17 +97,35 @@ def _offroad(agents: AgentRollout, idcs: np.ndarray, area: shapely.Geometry) -> 
     return ~shapely.intersects(hulls, area)
 
 
-def _agent_bounds(agents: AgentRollout) -> tuple[np.ndarray, np.ndarray]:
-    """Bounding box (lo, hi: (n_agents, 2)) of each agent's boxes over its whole rollout."""
-    reach = 0.5 * np.hypot(agents.length, agents.width)[:, None]
-    # (n_agents, 2, n_times): reducing along a contiguous last axis is ~5x faster here
-    xy = np.ascontiguousarray(agents.poses[..., :2].transpose(0, 2, 1))
-    return xy.min(axis=2) - reach, xy.max(axis=2) + reach
+def nearby_agents(ego: EgoRollout, table: AgentTable, config: RuleConfig) -> np.ndarray:
+    """The broad phase: indices of the agents that can come near the ego at all.
+
+    An agent counts when its conservative bounding box over the whole rollout (plus the
+    projection offsets) meets the box swept by the ego and its constant-velocity
+    projections, and it is not behind the ego now.
+    """
+    if len(table.state) == 0:
+        return np.zeros(0, dtype=int)
+    d_max = config.dt * n_offsets(config)  # [s] the largest projection offset
+    heading = ego.poses[:, PoseIdx.HEADING]
+    moving = ego.speeds >= config.stopped_speed
+    reach = (ego.speeds * moving * d_max)[:, None]
+    ends = ego.poses[:, :2] + reach * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+    swept = np.concatenate([ego.poses[:, :2], ends])
+    ego_radius = 0.5 * math.hypot(ego.length, ego.width)
+    a_lo, a_hi = reach_bounds(table, float(ego.times[-1]) + d_max)
+    near = np.all((a_lo <= swept.max(axis=0) + ego_radius)
+                  & (a_hi >= swept.min(axis=0) - ego_radius), axis=1)
+    idcs = np.nonzero(near)[0]
+    behind = _from_behind(ego.poses[0], table.state[idcs, :2],
+                          math.radians(config.rear_angle_deg))
+    return idcs[~behind]
 
 
 def evaluate_triggers(ego: EgoRollout, agents: AgentRollout, config: RuleConfig,
                       area: shapely.Geometry | None) -> Triggers:
-    """C_t and TTC_t for all agents; `agents` must cover times 0 .. (n_steps + n_offsets) dt."""
+    """C_t and TTC_t for the agents given (usually `nearby_agents`' rollouts); `agents`
+    must cover times 0 .. (n_steps + n_offsets) dt."""
     n_agents, n_times = agents.poses.shape[:2]
     n_steps = len(ego.times)  # steps incl. t = 0
     n_off = n_times - n_steps
@@ -131,22 +149,12 @@ def evaluate_triggers(ego: EgoRollout, agents: AgentRollout, config: RuleConfig,
     valid[:, 1:] = moving[:, None]
 
     ego_radius = 0.5 * math.hypot(ego.length, ego.width)
-    # the swept region's bounds: projections are straight, so their far ends suffice
-    swept = np.concatenate([ego.poses[:, :2], proj[moving, -1, :2]])
-    a_lo, a_hi = _agent_bounds(agents)
-    relevant = np.all((a_lo <= swept.max(axis=0) + ego_radius)
-                      & (a_hi >= swept.min(axis=0) - ego_radius), axis=1)
-    idcs = np.nonzero(relevant)[0]  # (m,) agents that may matter
-    idcs = idcs[~_from_behind(ego.poses[0], agents.poses[idcs, 0, :2],
-                              math.radians(config.rear_angle_deg))]
-    if len(idcs) == 0:
-        return Triggers(collision, ttc, contact_time, off_area)
-    length, width = agents.length[idcs], agents.width[idcs]
+    length, width = agents.length, agents.width
     radius = 0.5 * np.hypot(length, width)
 
     # pairs (agent, step t, offset d): projected ego vs the agent at t + d; d = 0 is C_t
     later = np.arange(n_steps)[:, None] + np.arange(n_off + 1)[None, :]  # (n_steps, n_off + 1)
-    future = agents.poses[idcs[:, None, None], later[None]]  # (m, n_steps, n_off + 1, 3)
+    future = agents.poses[:, later]  # (n_agents, n_steps, n_off + 1, 3)
     cand = circles_may_touch(proj[None, ..., :2], ego_radius, future[..., :2],
                              radius[:, None, None]) & valid[None]
     ai, ki, ji = np.nonzero(cand)
@@ -156,16 +164,16 @@ def evaluate_triggers(ego: EgoRollout, agents: AgentRollout, config: RuleConfig,
         return Triggers(collision, ttc, contact_time, off_area)
     at_once = ji == 0
     c_hit = hit & at_once
-    collision[idcs[ai[c_hit]], ki[c_hit]] = True
+    collision[ai[c_hit], ki[c_hit]] = True
     t_hit = hit & ~at_once
     if area is not None and t_hit.any():
         # TTC_t ignores agents that never touch the drivable area
         offroad = np.zeros(n_agents, dtype=bool)
-        hit_agents = idcs[np.unique(ai[t_hit])]
+        hit_agents = np.unique(ai[t_hit])
         offroad[hit_agents] = _offroad(agents, hit_agents, area)
-        t_hit &= ~offroad[idcs[ai]]
+        t_hit &= ~offroad[ai]
     # the smallest offset per (agent, step); where C_t holds TTC_t is 0, and C_t covers it
-    np.minimum.at(ttc, (idcs[ai[t_hit]], ki[t_hit]), offsets[ji[t_hit]])
+    np.minimum.at(ttc, (ai[t_hit], ki[t_hit]), offsets[ji[t_hit]])
     ttc[collision] = np.inf
 
     hit_any = collision.any(axis=1)
