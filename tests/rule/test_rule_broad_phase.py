@@ -1,0 +1,62 @@
+"""The broad phase may only drop agents that cannot matter: every box of every agent's
+rollout lies inside its reach bounds, and filtering never changes a decision."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from test_rule_properties import agents as agent_strategy
+from test_rule_properties import scenes
+
+from proto import Scene
+from services.rule_aeb import RuleConfig, assess
+from services.rule_aeb import decide as decide_module
+from services.rule_aeb import triggers as triggers_module
+from services.rule_aeb.agents import pack_agents, reach_bounds, rollout_table
+from services.rule_aeb.geometry import box_corners
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.integers(0, 10_000), min_size=1, max_size=8).flatmap(
+    lambda ids: st.tuples(*[agent_strategy(i) for i in range(len(ids))])),
+    st.sampled_from([1.0, 3.0, 4.6, 8.0]))
+def test_reach_bounds_hold_every_rolled_out_box(agents: tuple, horizon: float) -> None:
+    table = pack_agents(list(agents))
+    times = np.linspace(0.0, horizon, 47)
+    roll = rollout_table(table, np.arange(len(agents)), times)
+    corners = box_corners(roll.poses, roll.length[:, None], roll.width[:, None])
+    lo, hi = reach_bounds(table, horizon)
+    assert np.all(corners.min(axis=(1, 2)) >= lo - 1e-6)
+    assert np.all(corners.max(axis=(1, 2)) <= hi + 1e-6)
+
+
+@settings(max_examples=80, deadline=None)
+@given(scenes())
+def test_the_broad_phase_never_changes_a_decision(scene: Scene) -> None:
+    filtered = assess(scene)
+
+    def everyone(ego, table, config):  # noqa: ANN001, ANN202  (no broad phase at all)
+        idcs = np.arange(len(table.state))
+        behind = triggers_module._from_behind(ego.poses[0], table.state[idcs, :2],
+                                              np.radians(config.rear_angle_deg))
+        return idcs[~behind]
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(decide_module, "nearby_agents", everyone)
+        unfiltered = assess(scene)
+    keys = {"compute_ms"}
+    assert filtered.model_dump(exclude=keys) == unfiltered.model_dump(exclude=keys)
+
+
+def test_far_agents_are_dropped() -> None:
+    from rule_scenes import scene, vehicle
+
+    from services.rule_aeb.ego import rollout_ego
+
+    sc = scene(10.0, [vehicle("near", 20.0, 0.0), vehicle("far", 300.0, 0.0),
+                      vehicle("beside", 10.0, 40.0), vehicle("behind", -30.0, 0.0)])
+    config = RuleConfig()
+    near = triggers_module.nearby_agents(rollout_ego(sc, config), pack_agents(sc.agents), config)
+    assert [sc.agents[i].id for i in near] == ["near"]
