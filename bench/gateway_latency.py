@@ -6,10 +6,10 @@ Starts the rule service (`dual-aeb serve rule`), fake MLLMs (`gateway.fakes`: he
 answering in `--healthy-ms`, slow answering in `--slow-ms`, beyond the budget) and one
 gateway per MLLM case, all on 127.0.0.1. Each case sends `--requests` back-to-back requests
 from one keep-alive client, alternating a direct `POST /v1/assess` with the same scene and a
-`POST /v1/decide` through the gateway, so both see the same machine state. A stream of
-frames at 20 Hz (stream clock) goes through the gateway, so the MLLM is asked every
-`mllm_interval_s` (2.5 s = 50 requests) while the rules say normal (scene `clear`), and on
-every request while they brake (scene `hazard`, a stopped car 15 m ahead at 10 m/s).
+`POST /v1/decide` through the gateway, so both see the same machine state. The requests'
+timestamps follow the real clock, so the MLLM is asked every `mllm_interval_s` (2.5 s) while
+the rules say normal (scene `clear`), and on every request while they brake (scene
+`hazard`, a stopped car 15 m ahead at 10 m/s), one call in flight at a time.
 
 Latencies are measured from send to answer by the client (closed loop: one request at a
 time, so there is no queueing and no coordinated omission to correct for).
@@ -26,7 +26,6 @@ import platform
 import random
 import signal
 import socket
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -74,18 +73,23 @@ def pct(values: list[float], q: float) -> float:
 
 def run_case(client: httpx.Client, rule: str, gateway: str, scene_name: str, n: int,
              budget_ms: float, frame: str) -> dict:
-    scene = SCENES[scene_name]
+    scene = json.dumps(SCENES[scene_name]).encode()
     stream = f"bench-{scene_name}-{random.randrange(1 << 30)}"
+    # bodies pre-encoded, so the client's JSON work does not count against either path
+    head = b'{"stream_id": "' + stream.encode() + b'", "timestamp": '
+    tail = b', "scene": ' + scene + b', "frame": "' + frame.encode() + b'", "budget_ms": ' \
+        + repr(budget_ms).encode() + b"}"
+    headers = {"content-type": "application/json"}
     direct, via, sources, fallbacks = [], [], {}, {}
+    start = time.perf_counter()
     for i in range(-20, n):  # 20 warm-up rounds, not counted
         t = time.perf_counter()
-        response = client.post(rule + "/v1/assess", json=scene)
+        response = client.post(rule + "/v1/assess", content=scene, headers=headers)
         d = (time.perf_counter() - t) * 1e3
         assert response.status_code == 200, response.text
-        body = {"stream_id": stream, "timestamp": (i + 20) * 0.05, "scene": scene,
-                "frame": frame, "budget_ms": budget_ms}
+        body = head + repr(time.perf_counter() - start).encode() + tail  # stream clock = real
         t = time.perf_counter()
-        response = client.post(gateway + "/v1/decide", json=body)
+        response = client.post(gateway + "/v1/decide", content=body, headers=headers)
         g = (time.perf_counter() - t) * 1e3
         assert response.status_code == 200, response.text
         if i < 0:
@@ -100,7 +104,6 @@ def run_case(client: httpx.Client, rule: str, gateway: str, scene_name: str, n: 
         "direct_p50": pct(direct, 0.5), "direct_p99": pct(direct, 0.99),
         "gateway_p50": pct(via, 0.5), "gateway_p99": pct(via, 0.99), "gateway_max": max(via),
         "added_p50": pct(via, 0.5) - pct(direct, 0.5),
-        "added_mean": statistics.fmean(via) - statistics.fmean(direct),
         "over_budget": sum(v > budget_ms for v in via), "sources": sources,
         "fallbacks": fallbacks,
     }

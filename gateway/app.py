@@ -1,5 +1,8 @@
 """The gateway's thin FastAPI shell: `POST /v1/decide` -> `DecideService.decide`.
 
+Well-formed decide requests are served by `gateway.fastpath.DecideFastPath` (the same call,
+without FastAPI's per-request layers); the route here answers the rest and documents it.
+
     app = create_app(GatewaySettings(rule_url=..., mllm_url=...))
     uvicorn.run(app, host="127.0.0.1", port=8100)
 
@@ -30,6 +33,7 @@ from .clients import (
 )
 from .config import GatewaySettings
 from .decision_log import DecisionLog
+from .fastpath import DecideFastPath
 from .metrics import GatewayMetrics
 from .service import DecideService
 
@@ -84,6 +88,10 @@ def create_app(settings: GatewaySettings | None = None, *, rule: RuleClient | No
 
     app = FastAPI(title="Dual-AEB gateway", version="0.1.0", lifespan=lifespan)
     install_common(app, registry=metrics.registry, ready=lambda: "service" in holder)
+    # well-formed /v1/decide requests skip FastAPI's per-request layers; the route below
+    # answers everything else (413, 422, 503) and documents the endpoint
+    app.add_middleware(DecideFastPath, holder=holder, limits=limits,
+                       max_body_bytes=settings.max_body_bytes, clock=clock)
 
     @app.post("/v1/decide", response_model=DecideResponse)
     async def decide(request: Request) -> Response:

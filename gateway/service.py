@@ -12,8 +12,9 @@ One request, against its deadline `received_at + budget_ms - margin_ms`:
 2. The stream's state takes the frame. The MLLM is wanted when the rule decision is not
    normal, or when `mllm_interval_s` (stream clock) has passed since the stream's last call,
    and only once the stream has a frame. If the stream's one call is in flight, the request
-   waits for that one; else a call goes out unless the breaker is open or
-   `mllm_max_inflight` calls are out (`mllm_unavailable`, no wait, no queue).
+   waits for that one, unless the stream holds a fresh verdict (then that verdict applies
+   at once); else a call goes out unless the breaker is open or `mllm_max_inflight` calls
+   are out (`mllm_unavailable`, no wait, no queue).
 3. The request waits for the call until its deadline. An answer in time decides (source
    mllm); otherwise the answer leaves with `mllm_timeout` / `mllm_error` / ..., the call goes
    on to its own `mllm_deadline_ms`, and its verdict is kept for the stream's later requests
@@ -167,6 +168,10 @@ class DecideService:
             return True
         return timestamp - state.last_call >= self.settings.mllm_interval_s
 
+    def _fresh(self, verdict: CachedVerdict | None, timestamp: float) -> bool:
+        return verdict is not None and \
+            0 <= timestamp - verdict.window_end <= self.settings.mllm_fresh_s
+
     async def _mllm_path(self, state: StreamState, request: DecideRequest, rule: RuleDecision,
                          deadline: float) -> _MllmPath:
         path = _MllmPath()
@@ -176,7 +181,10 @@ class DecideService:
         elif not self._wanted(state, request.timestamp, rule):
             path.call = "not_due"
         elif state.busy():
-            task, path.call = state.inflight, "joined"
+            if self._fresh(state.verdict, request.timestamp):
+                path.call = "in_flight"  # the fresh verdict stands while the next is computed
+            else:
+                task, path.call = state.inflight, "joined"
         elif (window := state.window()) is None:
             path.call = "no_frame"
         elif not self.mllm_breaker.allow():

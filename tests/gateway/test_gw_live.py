@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import socket
 import statistics
 import subprocess
 import sys
@@ -79,7 +80,13 @@ class Cluster:
 def urls(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, str]]:
     logs = tmp_path_factory.mktemp("logs")
     cluster = Cluster()
-    ports = {name: free_port() for name in ("rule", "healthy", "slow", "hang", "dead")}
+    ports = {name: free_port() for name in ("rule", "healthy", "slow", "hang")}
+    # dead ports: bound and never listening, so connections are refused and no other
+    # process can take them while the tests run
+    dead = [socket.socket() for _ in range(2)]
+    for sock in dead:
+        sock.bind(("127.0.0.1", 0))
+    ports["dead"], dead_rule_port = (sock.getsockname()[1] for sock in dead)
     rule = cluster.start(rule_server_args(ports["rule"]), ports["rule"])
     mllm = {
         "healthy": cluster.start(fake_mllm_args(ports["healthy"], delay_s=0.005,
@@ -95,7 +102,7 @@ def urls(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, str]]:
                                      ("gw_slow", rule, mllm["slow"]),
                                      ("gw_hang", rule, mllm["hang"]),
                                      ("gw_dead_mllm", rule, mllm["dead"]),
-                                     ("gw_dead_rule", f"http://127.0.0.1:{free_port()}",
+                                     ("gw_dead_rule", f"http://127.0.0.1:{dead_rule_port}",
                                       mllm["healthy"])):
         port = free_port()
         out[name] = cluster.start(gateway_args(port, rule_url, mllm_url, logs / f"{name}.jsonl",
@@ -105,6 +112,8 @@ def urls(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, str]]:
         yield out
     finally:
         cluster.stop()
+        for sock in dead:
+            sock.close()
 
 
 def post(client: httpx.Client, url: str, body: dict) -> tuple[dict, float]:
@@ -211,8 +220,9 @@ def test_hung_mllm_concurrent_streams_within_budget(urls: dict[str, str]) -> Non
         return out, elapsed, budget
 
     with ThreadPoolExecutor(4) as pool:
-        # four client threads share one GIL: the client itself adds more than in sequence
-        check_hung_answers(list(pool.map(one, range(40))), client_slack_ms=2 * SLACK_MS)
+        # four client threads share one GIL (and the cores): as the client sees it, only
+        # "no answer waited for the MLLM"; the gateway's own measure stays strict
+        check_hung_answers(list(pool.map(one, range(40))), client_slack_ms=STALL_MS)
 
 
 def test_dead_mllm_breaker_opens_and_latency_falls_to_the_rule_path(

@@ -59,8 +59,16 @@ def test_non_normal_rule_asks_every_time_but_one_call_in_flight() -> None:
         assert {o.fallback_reason for o in outs} == {FallbackReason.MLLM_TIMEOUT}
         assert all(o.action == "emergency_braking" and o.source == "rule" for o in outs)
         await asyncio.sleep(0.25)  # the call ends in the background
-        out = await svc.decide(request("car", 0.4, budget_ms=20))
-        assert out.source in (Source.MLLM_CACHED, Source.MLLM)
+        out = await svc.decide(request("car", 0.4, budget_ms=20))  # sends the next call
+        assert (out.source, out.fallback_reason) == (Source.MLLM_CACHED,
+                                                     FallbackReason.MLLM_TIMEOUT)
+        # while that call runs, the fresh verdict applies at once: no waiting on the call
+        t = time.perf_counter()
+        out = await svc.decide(request("car", 0.45, budget_ms=20))
+        assert (time.perf_counter() - t) * 1e3 < 10
+        assert (out.source, out.fallback_reason, out.mllm_age_s) == (Source.MLLM_CACHED, None,
+                                                                     0.45)
+        assert len(mllm.requests) == 2
         await svc.aclose()
     run(body)
 

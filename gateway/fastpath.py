@@ -1,0 +1,94 @@
+"""An ASGI middleware that serves the happy path of `POST /v1/decide` directly.
+
+Why: FastAPI's per-request machinery (routing, dependency solving, its exception layers)
+measured 0.25-0.4 ms per request here, a third of the gateway's 1 ms p50 allowance. This
+middleware parses a well-formed body itself and calls the same `DecideService.decide`.
+Anything else goes on to the FastAPI app unchanged: other routes, and any request the
+fast path does not answer (a body over the limit, one that does not validate, a service
+not ready); for those the body read so far is replayed, so FastAPI's route and the shared
+handlers (`services.common.install_common`) give their usual 413 / 422 / 503 answers.
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+from collections.abc import Callable, MutableMapping
+from typing import Any
+
+from pydantic import ValidationError
+
+from proto import DecideRequest, Limits
+
+__all__ = ["DecideFastPath"]
+
+Scope = MutableMapping[str, Any]
+Message = MutableMapping[str, Any]
+
+
+class DecideFastPath:
+    def __init__(self, app: Callable, *, holder: dict, limits: Limits, max_body_bytes: int,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
+        self.app = app
+        self._holder = holder  # {"service": DecideService} while the app is up
+        self._limits = limits
+        self._max = max_body_bytes
+        self._clock = clock
+
+    async def __call__(self, scope: Scope, receive: Callable, send: Callable) -> None:
+        if scope["type"] != "http" or scope["path"] != "/v1/decide" \
+                or scope["method"] != "POST":
+            await self.app(scope, receive, send)
+            return
+        received_at = self._clock()
+        chunks: list[bytes] = []
+        size, more = 0, True
+        while more and size <= self._max:
+            message = await receive()
+            if message["type"] != "http.request":
+                return  # the client went away
+            chunk = message.get("body", b"")
+            chunks.append(chunk)
+            size += len(chunk)
+            more = message.get("more_body", False)
+        body = b"".join(chunks)
+        service = self._holder.get("service")
+        request = None
+        if size <= self._max and service is not None:
+            try:
+                request = DecideRequest.model_validate_json(body,
+                                                            context={"limits": self._limits})
+            except ValidationError:
+                request = None
+        if request is None:
+            await self.app(scope, _replay(body, more, receive), send)
+            return
+        request_id = _header(scope, b"x-request-id")[:128] or uuid.uuid4().hex
+        answer = (await service.decide(request, request_id=request_id,
+                                       received_at=received_at)).model_dump_json().encode()
+        await send({"type": "http.response.start", "status": 200, "headers": [
+            (b"content-type", b"application/json"),
+            (b"content-length", str(len(answer)).encode()),
+            (b"x-request-id", request_id.encode("latin-1", "replace"))]})
+        await send({"type": "http.response.body", "body": answer})
+
+
+def _header(scope: Scope, name: bytes) -> str:
+    for key, value in scope.get("headers", ()):
+        if key == name:
+            return value.decode("latin-1")
+    return ""
+
+
+def _replay(body: bytes, more: bool, receive: Callable) -> Callable:
+    """A `receive` that first hands back what was already read, then the rest."""
+    sent = False
+
+    async def replayed() -> Message:
+        nonlocal sent
+        if not sent:
+            sent = True
+            return {"type": "http.request", "body": body, "more_body": more}
+        return await receive()
+
+    return replayed
