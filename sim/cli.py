@@ -34,6 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mllm-mode", choices=("signal", "decision", "full"),
                         default="decision", help="in-process MLLM mode (the gateway's default: "
                         "decision)")
+    parser.add_argument("--hard-brake-floor", type=float, default=None,
+                        help="[s] in-process arbitration's safety floor (default: the gateway's "
+                        "1.0; 0: the paper's pure behaviour)")
     parser.add_argument("--model", default=None, help="MLLM model dir (default: the tiny one)")
     parser.add_argument("--out", required=True, help="output directory")
     parser.add_argument("--seed", type=int, default=0)
@@ -69,8 +72,13 @@ def make_decider(args: argparse.Namespace):
 
     from .dual import DualDecider, InProcessMllm
     mllm = InProcessMllm(args.model, mode=proto.Mode(args.mllm_mode))
+    arbitration = None
+    if args.hard_brake_floor is not None:
+        from gateway.arbitration import ArbitrationConfig
+        arbitration = ArbitrationConfig(hard_brake_floor_s=args.hard_brake_floor)
     return DualDecider(mllm.infer, mllm_interval_s=args.mllm_interval,
-                       mllm_latency_s=args.mllm_latency, mllm_only=args.config == "mllm")
+                       mllm_latency_s=args.mllm_latency, mllm_only=args.config == "mllm",
+                       arbitration_config=arbitration)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -1,0 +1,72 @@
+"""Rule + MLLM in-process through the gateway's arbitration, with a scripted stand-in MLLM."""
+
+from __future__ import annotations
+
+import base64
+
+import proto
+from gateway.arbitration import ArbitrationConfig
+from sim.deciders import RuleDecider
+from sim.dual import DualDecider
+from sim.metrics import scenario_metrics
+from sim.runner import RunnerConfig, run_scenario
+from sim.scenarios import paper_suite
+
+SMALL = RunnerConfig(frame_width=64, frame_height=64)
+TRUCK = next(s for s in paper_suite() if s.name == "paper-face-truck-60kmh-truck30")
+
+
+class ScriptedMllm:
+    """Answers every window with one action; records what it was shown."""
+
+    def __init__(self, action: proto.Action, p: float) -> None:
+        self.action, self.p = action, p
+        self.calls: list[tuple[int, str]] = []
+
+    def __call__(self, frames: list[str], prompt: str) -> proto.InferResponse:
+        assert all(base64.b64decode(f)[:2] == b"\xff\xd8" for f in frames)  # JPEG frames
+        self.calls.append((len(frames), prompt))
+        return proto.InferResponse(action=self.action, brake_probability=self.p,
+                                   answers=proto.Answers(decision=f"{self.action.value}."),
+                                   model="scripted", batch_size=1,
+                                   timings_ms=proto.InferTimings(queue=0.0, compute=0.0))
+
+
+def test_a_verdict_of_normal_filters_the_phantom_pedestrian() -> None:
+    rule = scenario_metrics(run_scenario(TRUCK, RuleDecider(), SMALL, "rule"))
+    mllm = ScriptedMllm(proto.Action.NORMAL, 0.05)
+    pure = DualDecider(mllm, arbitration_config=ArbitrationConfig(hard_brake_floor_s=0.0))
+    dual = scenario_metrics(run_scenario(TRUCK, pure, SMALL, "dual"))
+    assert rule["needless_brakes"] >= 1 and not rule["success"]
+    assert dual["needless_brakes"] == 0 and dual["success"]
+    assert dual["decisions_by_source"].get("mllm", 0) >= 1
+    assert max(n for n, _ in mllm.calls) == 5  # the paper's 5-frame window
+    assert any(p.startswith("Initial decision") for _, p in mllm.calls)  # the AEB-Prompt
+
+
+def test_the_safety_floor_still_brakes_for_the_phantom() -> None:
+    """With the gateway's default floor (1.0 s) a rule emergency brake close to contact
+    stands over the MLLM's normal, so the phantom still brakes the car, in bursts."""
+    mllm = ScriptedMllm(proto.Action.NORMAL, 0.05)
+    dual = scenario_metrics(run_scenario(TRUCK, DualDecider(mllm), SMALL, "dual"))
+    assert dual["needless_brakes"] >= 1
+    assert dual["decisions_by_source"].get("rule", 0) >= 1
+
+
+def test_mllm_only_and_the_trigger_interval() -> None:
+    counts = {}
+    for interval in (0.5, 2.5, 5.0):
+        mllm = ScriptedMllm(proto.Action.NORMAL, 0.1)
+        log = run_scenario(TRUCK, DualDecider(mllm, mllm_interval_s=interval, mllm_only=True),
+                           SMALL, "mllm")
+        counts[interval] = len(mllm.calls)
+        assert all(p == "" for _, p in mllm.calls)  # alone: no rule prompt
+        assert {d.action for d in log.decisions} == {"normal"}
+    assert counts[0.5] > counts[2.5] > counts[5.0] >= 1
+
+
+def test_simulated_latency_delays_the_verdict() -> None:
+    mllm = ScriptedMllm(proto.Action.EARLY_WARNING, 0.4)
+    log = run_scenario(TRUCK, DualDecider(mllm, mllm_latency_s=1.0), SMALL, "dual")
+    first = next(d for d in log.decisions if d.source != "rule")
+    assert first.t >= 1.0 and first.source == "mllm_cached"
