@@ -61,9 +61,9 @@ def build_service(settings: GatewaySettings, *, rule: RuleClient | None = None,
     if settings.log_path is not None:
         log = DecisionLog(settings.log_path, flush_ms=settings.log_flush_ms,
                           max_bytes=settings.log_max_bytes, backups=settings.log_backups)
-    service = DecideService(settings, rule=rule, local_rule=local_rule or LocalRuleClient(),
-                            mllm=mllm, log=log, metrics=metrics, clock=clock)
-    return service
+    local_rule = local_rule or LocalRuleClient.from_environment()
+    return DecideService(settings, rule=rule, local_rule=local_rule, mllm=mllm, log=log,
+                         metrics=metrics, clock=clock)
 
 
 def create_app(settings: GatewaySettings | None = None, *, rule: RuleClient | None = None,

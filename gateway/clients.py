@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import asyncio
 from collections.abc import Callable
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import httpx
 from pydantic import ValidationError
@@ -22,6 +22,9 @@ from pydantic import ValidationError
 from proto import InferRequest, InferResponse, RuleDecision, Scene
 
 from .http11 import Http11Pool, HttpProtocolError
+
+if TYPE_CHECKING:
+    from services.rule_aeb.config import RuleConfig
 
 __all__ = [
     "FastRuleClient",
@@ -176,13 +179,25 @@ class HttpMllmClient:
 
 
 class LocalRuleClient:
-    """The rule library in-process (`services.rule_aeb.assess`, or any `assess` given)."""
+    """The rule library in-process: `services.rule_aeb.assess` with `config`, or any
+    `assess(scene)` given. The gateway's default reads the core configuration from the same
+    environment as the rule service (`DUAL_AEB_RULE_CORE__<FIELD>`), so that its fallback
+    decides as the service would."""
 
-    def __init__(self, assess: Callable[[Scene], RuleDecision] | None = None) -> None:
+    def __init__(self, assess: Callable[[Scene], RuleDecision] | None = None, *,
+                 config: RuleConfig | None = None) -> None:
         if assess is None:
             from services.rule_aeb import assess as library_assess
-            assess = library_assess
+
+            def assess(scene: Scene) -> RuleDecision:
+                return library_assess(scene, config)
         self._assess = assess
+
+    @classmethod
+    def from_environment(cls) -> LocalRuleClient:
+        from services.rule_aeb.settings import RuleServiceSettings
+
+        return cls(config=RuleServiceSettings().core)
 
     def assess_now(self, scene: Scene) -> RuleDecision:
         """The decision, computed synchronously (a few hundred microseconds)."""
@@ -194,5 +209,3 @@ class LocalRuleClient:
 
     async def aclose(self) -> None:
         return None
-
-

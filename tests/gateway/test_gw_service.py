@@ -190,3 +190,10 @@ def test_every_decision_is_logged(tmp_path: Path) -> None:
         assert first["mllm"]["action"] == "normal" and first["rule"]["action"] == "normal"
         assert len({r["input_sha256"] for r in records}) == 1  # same scene and frame
     run(body)
+
+
+def test_in_process_rule_reads_the_rule_services_environment(monkeypatch) -> None:
+    monkeypatch.setenv("DUAL_AEB_RULE_CORE__POLICY", "paper")
+    decision = LocalRuleClient.from_environment().assess_now(scene(15.0))
+    assert decision.policy == "paper"
+    assert LocalRuleClient().assess_now(scene(15.0)).policy == "graded"
