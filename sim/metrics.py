@@ -117,6 +117,11 @@ def scenario_metrics(log) -> dict[str, Any]:
         "success": rc >= 1.0 and not infractions,
         "emergency_brakes": len(onsets),
         "needless_brakes": len(needless),
+        # [s] time spent emergency braking while ground truth showed no hazard
+        "needless_brake_s": round(sum(
+            (decisions[i + 1].t if i + 1 < len(decisions) else decisions[i].t + 0.1)
+            - decisions[i].t for i, d in enumerate(decisions)
+            if d.action == "emergency_braking" and d.gt_ttc is None), 2),
         "first_alert_s": round(first_alert.t, 3) if first_alert else None,
         "first_alert_action": first_alert.action if first_alert else None,
         "first_alert_gt_ttc_s": (round(first_alert.gt_ttc, 2)
@@ -165,6 +170,7 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "needless_brakes": sum(r["needless_brakes"] for r in rows),
         "needless_brakes_hazard_free": sum(r["needless_brakes"] for r in rows
                                            if not r["hazard"]),
+        "needless_brake_s": round(sum(r["needless_brake_s"] for r in rows), 2),
         "emergency_brakes": sum(r["emergency_brakes"] for r in rows),
         "late_warnings": sum(1 for r in rows if r["warning_late"]),
         "mean_impact_speed_kmh": (round(sum(r["impact_speed_kmh"] for r in collided)
