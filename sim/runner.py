@@ -165,7 +165,7 @@ def run_scenario(scenario: Scenario, decider: Decider | None, config: RunnerConf
     hold_until = -1.0  # [s] AEB standstill hold
     max_steps = int(round(setup.time_limit / dt))
     stream_id = f"sim-{scenario.name}-{config_name}"[:128]
-    frames = None
+    camera = None  # the front camera, built when a decider first wants a frame
     light = setup.road.light_for_ego()
     if decider is not None:
         decider.reset()
@@ -189,10 +189,10 @@ def run_scenario(scenario: Scenario, decider: Decider | None, config: RunnerConf
             if decider is not None:
                 frame = None
                 if decider.wants_frame(world.t):
-                    if frames is None:
+                    if camera is None:
                         from sim.render import FrontCamera  # rendering only when wanted
-                        frames = FrontCamera(cfg.frame_width, cfg.frame_height)
-                    frame = frames.render_b64(setup.road, snap)
+                        camera = FrontCamera(cfg.frame_width, cfg.frame_height)
+                    frame = camera.render_b64(setup.road, snap)
                 request = proto.DecideRequest(stream_id=stream_id, timestamp=round(world.t, 6),
                                               scene=to_scene(snap.ego, seen, plan), frame=frame)
                 t0 = time.perf_counter()
