@@ -90,8 +90,9 @@ class GatewaySettings(BaseSettings):
                                    "together; more are refused, never queued")
     rule_max_connections: int = Field(32, ge=1, description="pooled connections to the rule "
                                       "service")
-    max_streams: int = Field(256, ge=1, description="streams kept (least recently used "
-                             "evicted first)")
+    max_streams: int = Field(64, ge=1, description="streams kept (least recently used "
+                             "evicted first); frames held: at most max_streams x "
+                             "(window_frames + 1)")
     stream_idle_s: float = Field(60.0, gt=0, description="[s] a stream silent this long (wall "
                                  "clock) is forgotten")
     max_body_bytes: int = Field(4_000_000, ge=1024, description="[bytes] a /v1/decide body: "
