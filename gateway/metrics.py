@@ -33,6 +33,9 @@ class GatewayMetrics:
         self.over_budget = Counter("dual_aeb_gateway_over_budget_total",
                                    "answers that left after their budget (should stay 0)",
                                    registry=r)
+        self.log_errors = Counter("dual_aeb_gateway_log_errors_total",
+                                  "decisions the log could not take (answered all the same)",
+                                  registry=r)
         self.breaker = Gauge("dual_aeb_gateway_breaker_state",
                              "circuit breaker state: 0 closed, 1 half-open, 2 open",
                              ["upstream"], registry=r)

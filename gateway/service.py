@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
+import logging
 import time
 import uuid
 from collections.abc import Callable
@@ -52,6 +53,8 @@ from .metrics import GatewayMetrics
 from .streams import CachedVerdict, StreamState, StreamTable
 
 __all__ = ["DecideService", "MllmOutcome"]
+
+logger = logging.getLogger("dual_aeb.gateway")
 
 _FALLBACK = {"timeout": FallbackReason.MLLM_TIMEOUT, "error": FallbackReason.MLLM_ERROR,
              "unavailable": FallbackReason.MLLM_UNAVAILABLE}
@@ -133,8 +136,13 @@ class DecideService:
                                      total=round(total_ms, 3)),
             reason=final.reason)
         if self._log is not None:
-            self._log.append(self._record(request, response, request_id, scene_json,
-                                          budget_ms, rule_fallback is not None, path))
+            record = self._record(request, response, request_id, scene_json, budget_ms,
+                                  rule_fallback is not None, path)
+            try:
+                self._log.append(record)
+            except OSError as exc:  # a full disk must not withhold a braking decision
+                self.metrics.log_errors.inc()
+                logger.error("decision log write failed (%s): %s", exc, record)
         self._count(response, budget_ms, t0)
         return response
 

@@ -197,3 +197,17 @@ def test_in_process_rule_reads_the_rule_services_environment(monkeypatch) -> Non
     decision = LocalRuleClient.from_environment().assess_now(scene(15.0))
     assert decision.policy == "paper"
     assert LocalRuleClient().assess_now(scene(15.0)).policy == "graded"
+
+
+def test_a_failing_log_does_not_withhold_the_answer(tmp_path: Path) -> None:
+    class BrokenLog(DecisionLog):
+        def append(self, record: dict) -> None:
+            raise OSError(28, "No space left on device")
+
+    async def body() -> None:
+        svc = service(mllm=None, log=BrokenLog(tmp_path / "d.jsonl"))
+        out = await svc.decide(request("car", 0.0))
+        assert out.action == "normal"
+        assert svc.metrics.log_errors._value.get() == 1
+        await svc.aclose()
+    run(body)
