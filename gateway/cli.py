@@ -57,5 +57,6 @@ def run(args: argparse.Namespace) -> int:
 
     settings = settings_from_args(args)
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port,
-                log_level=settings.log_level, access_log=False)
+                log_level=settings.log_level, access_log=False,
+                limit_concurrency=settings.max_concurrency, timeout_graceful_shutdown=5)
     return 0

@@ -95,6 +95,8 @@ class GatewaySettings(BaseSettings):
                              "(window_frames + 1)")
     stream_idle_s: float = Field(60.0, gt=0, description="[s] a stream silent this long (wall "
                                  "clock) is forgotten")
+    max_concurrency: int = Field(256, ge=1, description="requests handled at once; beyond "
+                                 "that uvicorn answers 503 at once instead of queueing")
     max_body_bytes: int = Field(4_000_000, ge=1024, description="[bytes] a /v1/decide body: "
                                 "one 2 MB base64 frame plus a full scene")
 
