@@ -1,0 +1,107 @@
+"""gateway.http11 against a scripted asyncio server: framing, keep-alive, stale connections."""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+
+from gateway.http11 import Http11Pool, HttpProtocolError
+
+
+async def serve(answers: list[bytes], *, close_after: int | None = None
+                ) -> tuple[asyncio.Server, list[bytes], list[int]]:
+    """A server answering each request on a connection with the next scripted answer."""
+    requests: list[bytes] = []
+    connections: list[int] = []
+
+    async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        connections.append(1)
+        served = 0
+        try:
+            while True:
+                head = await reader.readuntil(b"\r\n\r\n")
+                length = int(head.lower().split(b"content-length: ")[1].split(b"\r\n")[0])
+                requests.append(head + await reader.readexactly(length))
+                writer.write(answers[min(len(requests), len(answers)) - 1])
+                await writer.drain()
+                served += 1
+                if close_after is not None and served >= close_after:
+                    break
+        except (asyncio.IncompleteReadError, ConnectionError):
+            pass
+        writer.close()
+
+    server = await asyncio.start_server(handle, "127.0.0.1", 0)
+    return server, requests, connections
+
+
+async def stop(pool: Http11Pool, server: asyncio.Server) -> None:
+    await pool.aclose()
+    server.close()
+    await asyncio.sleep(0.05)  # let the handlers see the clients' EOF and end
+    await server.wait_closed()
+
+
+def url(server: asyncio.Server) -> str:
+    return f"http://127.0.0.1:{server.sockets[0].getsockname()[1]}"
+
+
+OK = b"HTTP/1.1 200 OK\r\ncontent-type: application/json\r\ncontent-length: 7\r\n\r\n{\"a\":1}"
+
+
+def test_keep_alive_reuses_one_connection() -> None:
+    async def body() -> None:
+        server, requests, connections = await serve([OK])
+        pool = Http11Pool(url(server))
+        for _ in range(3):
+            assert await pool.post("/v1/assess", b'{"x":1}') == (200, b'{"a":1}')
+        assert len(connections) == 1 and len(requests) == 3
+        assert requests[0].startswith(b"POST /v1/assess HTTP/1.1\r\n")
+        assert requests[0].endswith(b'\r\n\r\n{"x":1}')
+        await stop(pool, server)
+    asyncio.run(body())
+
+
+def test_chunked_and_connection_close() -> None:
+    chunked = (b"HTTP/1.1 503 Service Unavailable\r\ntransfer-encoding: chunked\r\n"
+               b"connection: close\r\n\r\n4\r\nbusy\r\n3\r\n!!!\r\n0\r\n\r\n")
+
+    async def body() -> None:
+        server, _, connections = await serve([chunked])
+        pool = Http11Pool(url(server))
+        assert await pool.post("/p", b"{}") == (503, b"busy!!!")
+        assert await pool.post("/p", b"{}") == (503, b"busy!!!")
+        assert len(connections) == 2  # "connection: close" is honoured
+        await stop(pool, server)
+    asyncio.run(body())
+
+
+def test_a_connection_the_server_closed_while_idle_is_replaced() -> None:
+    async def body() -> None:
+        server, requests, connections = await serve([OK], close_after=1)
+        pool = Http11Pool(url(server))
+        assert (await pool.post("/p", b"{}"))[0] == 200
+        await asyncio.sleep(0.05)  # the server has closed that connection by now
+        assert (await pool.post("/p", b"{}"))[0] == 200
+        assert len(connections) == 2 and len(requests) == 2
+        await stop(pool, server)
+    asyncio.run(body())
+
+
+def test_garbage_and_refused() -> None:
+    async def body() -> None:
+        server, _, _ = await serve([b"SMTP ready\r\n\r\n"])
+        address = url(server)
+        pool = Http11Pool(address)
+        with pytest.raises(HttpProtocolError, match="status line"):
+            await pool.post("/p", b"{}")
+        await stop(pool, server)
+        with pytest.raises(OSError):
+            await Http11Pool(address).post("/p", b"{}")
+    asyncio.run(body())
+
+
+def test_only_plain_http() -> None:
+    with pytest.raises(ValueError, match="https"):
+        Http11Pool("https://rule:8101")
