@@ -33,6 +33,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from pydantic import ValidationError
+
 from proto import (
     Action,
     DecideRequest,
@@ -203,7 +205,12 @@ class DecideService:
             path.call, path.fallback = "saturated", FallbackReason.MLLM_UNAVAILABLE
             self.metrics.mllm_calls.labels("saturated").inc()
         else:
-            task, path.call = self._launch(state, request, rule, *window), "sent"
+            try:
+                task, path.call = self._launch(state, request, rule, *window), "sent"
+            except ValidationError:  # e.g. a prompt over the MLLM's caps: our fault, no call
+                self.mllm_breaker.release()
+                path.call, path.fallback = "invalid_request", FallbackReason.MLLM_ERROR
+                self.metrics.mllm_calls.labels("error").inc()
 
         if task is not None:
             t = self._clock()

@@ -21,7 +21,7 @@ def parse(*argv: str) -> GatewaySettings:
 def test_flags_win_over_environment(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("DUAL_AEB_GATEWAY_BUDGET_MS", "40")
     monkeypatch.setenv("DUAL_AEB_GATEWAY_MLLM_INTERVAL_S", "5")
-    settings = parse("--budget-ms", "30", "--no-allow-deescalation", "--mllm-mode", "signal",
+    settings = parse("--budget-ms", "30", "--allow-deescalation", "false", "--mllm-mode", "signal",
                      "--mllm-url", "")
     assert settings.budget_ms == 30 and settings.mllm_interval_s == 5
     assert settings.allow_deescalation is False and settings.mllm_mode == "signal"

@@ -211,3 +211,16 @@ def test_a_failing_log_does_not_withhold_the_answer(tmp_path: Path) -> None:
         assert svc.metrics.log_errors._value.get() == 1
         await svc.aclose()
     run(body)
+
+
+def test_an_infer_request_the_mllm_would_refuse_is_not_sent() -> None:
+    async def body() -> None:
+        mllm = FakeMllm("normal")
+        long_prompt = rule_decision("early_warning", 2.5).model_copy(
+            update={"aeb_prompt": "x" * 5000})  # over the contract's 4000 characters
+        svc = service(rule=FakeRule(long_prompt), mllm=mllm)
+        out = await svc.decide(request("car", 0.0))
+        assert not mllm.requests and out.fallback_reason == FallbackReason.MLLM_ERROR
+        assert out.action == "early_warning" and out.source == "rule"
+        await svc.aclose()
+    run(body)
