@@ -43,6 +43,8 @@ class RunnerConfig(BaseModel):
                                  "braking, a pre-brake stage below comfort deceleration")
     stop_hold_s: float = Field(0.5, gt=0, description="[s] standing still this long ends a test "
                                "(Euro NCAP: the test ends when the VUT stops)")
+    stop_speed: float = Field(0.5, ge=0, description="[m/s] a mean speed below this (about "
+                              "2 km/h) over stop_hold_s counts as stopped for the test's end")
     standstill_hold_s: float = Field(2.0, ge=0, description="[s] after an AEB action stops the "
                                      "ego, the brakes hold this long (AEB standstill hold)")
     open_loop: bool = Field(False, description="hold the test speed, no stack, no AEB")
@@ -161,7 +163,6 @@ def run_scenario(scenario: Scenario, decider: Decider | None, config: RunnerConf
     start_x = world.ego.state.x
     accel_cmd, steer_cmd = 0.0, 0.0
     action = proto.Action.NORMAL
-    stopped_for = 0.0
     hold_until = -1.0  # [s] AEB standstill hold
     max_steps = int(round(setup.time_limit / dt))
     stream_id = f"sim-{scenario.name}-{config_name}"[:128]
@@ -236,7 +237,9 @@ def run_scenario(scenario: Scenario, decider: Decider | None, config: RunnerConf
             front_now = ego.x + snap.ego.length / 2
             if front_before < light.stop_line_x <= front_now and light.state_at(world.t) == "red":
                 log.red_light_violation = True
-        stopped_for = stopped_for + dt if ego.speed < 0.05 else 0.0
+        hold_steps = max(1, int(round(cfg.stop_hold_s / dt)))
+        stood = (len(log.x) >= hold_steps
+                 and ego.x - log.x[-hold_steps] < cfg.stop_speed * cfg.stop_hold_s)
         end = None
         if world.collision is not None:
             end = "collision"
@@ -244,7 +247,7 @@ def run_scenario(scenario: Scenario, decider: Decider | None, config: RunnerConf
             end = "route_completed"
         elif setup.done is not None and setup.done(world.snapshot()):
             end = "protocol_end"
-        elif scenario.stop_completes and stopped_for >= cfg.stop_hold_s:
+        elif scenario.stop_completes and stood:
             front = ego.x + snap.ego.length / 2
             near = setup.conflict_x is None or setup.conflict_x - front <= setup.stop_zone
             end = "stopped" if near else "stopped_early"
