@@ -154,38 +154,43 @@ def rollout_ego(scene: Scene, config: RuleConfig) -> EgoRollout:
     s_ref, v_ref = _reference(arc[:len(plan_times)], plan_times, n, dt)
     a_ref = [(v_ref[k + 1] - v_ref[k]) / dt for k in range(n)]
 
+    min_look, look_time = config.min_lookahead, config.lookahead_time
+    max_steer, max_accel, max_decel = config.max_steer, config.max_accel, config.max_decel
+
     def steer_command(v_now: float, s_now: float) -> float:
-        lookahead = max(config.min_lookahead, v_now * config.lookahead_time)
-        delta = _pure_pursuit(x, y, heading, lane.point_at(s_now + lookahead), wheelbase)
-        return max(-config.max_steer, min(config.max_steer, delta))
+        lookahead = v_now * look_time
+        delta = _pure_pursuit(x, y, heading, lane.point_at(s_now + (
+            lookahead if lookahead > min_look else min_look)), wheelbase)
+        return max_steer if delta > max_steer else -max_steer if delta < -max_steer else delta
 
     steer = steer_command(v, s)  # assume the ego is already following its plan
     out = [(ego.x, ego.y, ego.heading, v)]
     max_dsteer = config.max_steer_rate * dt
     omega = config.speed_gain
+    cos, sin, tan = math.cos, math.sin, math.tan
     for k in range(n):
         a = a_ref[k] + 2 * omega * (v_ref[k] - v) + omega * omega * (s_ref[k] - s)
-        a = max(-config.max_decel, min(config.max_accel, a))
+        a = max_accel if a > max_accel else -max_decel if a < -max_decel else a
         if v + a * dt < 0.0:  # stop within the step instead of reversing
             ds = v * v / (2 * -a) if a < 0 else 0.0
             v_new = 0.0
         else:
             ds = v * dt + 0.5 * a * dt * dt
             v_new = v + a * dt
-        wanted = steer_command(v, s)
-        steer += max(-max_dsteer, min(max_dsteer, wanted - steer))
-        curvature = math.tan(steer) / wheelbase
+        turn = steer_command(v, s) - steer
+        steer += max_dsteer if turn > max_dsteer else -max_dsteer if turn < -max_dsteer else turn
+        curvature = tan(steer) / wheelbase
         dtheta = curvature * ds
-        if abs(dtheta) < 1e-9:
-            x += ds * math.cos(heading)
-            y += ds * math.sin(heading)
+        if -1e-9 < dtheta < 1e-9:
+            x += ds * cos(heading)
+            y += ds * sin(heading)
         else:
-            x += (math.sin(heading + dtheta) - math.sin(heading)) / curvature
-            y -= (math.cos(heading + dtheta) - math.cos(heading)) / curvature
+            x += (sin(heading + dtheta) - sin(heading)) / curvature
+            y -= (cos(heading + dtheta) - cos(heading)) / curvature
         heading += dtheta
         s += ds
         v = v_new
-        out.append((x + half_wb * math.cos(heading), y + half_wb * math.sin(heading), heading, v))
+        out.append((x + half_wb * cos(heading), y + half_wb * sin(heading), heading, v))
     state = np.array(out)  # (n + 1, 4)
     times = np.arange(n + 1) * dt
     return EgoRollout(poses=state[:, :3], speeds=state[:, 3], times=times,
