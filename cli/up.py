@@ -113,7 +113,9 @@ def run(args: argparse.Namespace) -> int:
     urls: list[tuple[str, str, subprocess.Popen]] = []
     try:
         for name, url, command in _children(args):
-            proc = subprocess.Popen(command, preexec_fn=_child_setup, env={**os.environ})
+            # own session: a terminal's Ctrl-C reaches only `up`, which stops each child once
+            proc = subprocess.Popen(command, preexec_fn=_child_setup, start_new_session=True,
+                                    env={**os.environ})
             procs.append((name, proc))
             urls.append((name, url, proc))
             if name == "rule":  # the gateway warms its connections to it at start-up

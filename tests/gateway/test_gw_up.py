@@ -75,3 +75,25 @@ def test_up_rule_path_only_stops_on_ctrl_c(tmp_path: Path) -> None:
                     reason="the MLLM service needs torch")
 def test_up_all_three_stops_on_sigterm(tmp_path: Path) -> None:
     run_up(tmp_path, stop=signal.SIGTERM, timeout_s=120)
+
+
+def test_up_stops_the_rest_when_a_child_dies(tmp_path: Path) -> None:
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cli.main", "up", "--no-mllm", "--gateway-port", str(port),
+         "--rule-port", str(free_port()), "--log-path", str(tmp_path / "d.jsonl")],
+        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL)
+    try:
+        wait_ready(f"http://127.0.0.1:{port}", proc, timeout_s=40)
+        kids = children_of(proc.pid)
+        os.kill(kids[0], signal.SIGKILL)  # the rule service
+        assert proc.wait(timeout=20) == 1
+        deadline = time.monotonic() + 5
+        while any(alive(k) for k in kids) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not any(alive(k) for k in kids)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
