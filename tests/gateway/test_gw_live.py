@@ -160,6 +160,21 @@ def test_normal_path(urls: dict[str, str]) -> None:
         assert big.status_code == 413
 
 
+def test_interval_respected_over_a_simulated_stream(urls: dict[str, str]) -> None:
+    gw, mllm = urls["gw_normal"], urls["mllm_healthy"]
+    with httpx.Client(timeout=5) as client:
+        sources = [post(client, gw, decide_body("interval", i * 0.1))[0]["source"]
+                   for i in range(100)]  # 10 s at 10 Hz, the rules say normal throughout
+        calls = client.get(mllm + "/fake/stats").json()["by_stream"]["interval"]
+        # asked at t = 0, 2.5, 5.0 and 7.5 s: every mllm_interval_s, not on every frame
+        assert calls == 4
+        # each verdict decides its own request (a loaded machine may delay one past the
+        # budget; then it lands as cached), and serves the following ones while fresh
+        assert sources.count("mllm") >= 3 and sources.count("rule") <= 1
+        # the windows it saw: 5 frames once the stream had 1.6 s of them
+        assert client.get(mllm + "/fake/stats").json()["frames_last"] == 5
+
+
 def test_slow_mllm_answers_within_budget_then_the_cached_verdict(urls: dict[str, str]) -> None:
     gw = urls["gw_slow"]
     with httpx.Client(timeout=5) as client:
