@@ -116,20 +116,23 @@ def build_tiny(out_dir: str | Path) -> Path:
 
 
 def ensure_tiny(cache_dir: str | Path) -> Path:
-    """The tiny model in `cache_dir`, built on first use (atomically: build beside, rename)."""
+    """The tiny model in `cache_dir`, built there on first use.
+
+    Built in a hidden directory inside `cache_dir` (the same filesystem, also when `cache_dir`
+    is a mounted volume), then moved in file by file with `dual_aeb.json`, the completion
+    marker, last. Concurrent first starts are harmless: every build writes the same bytes."""
     cache_dir = Path(cache_dir)
-    if (cache_dir / "dual_aeb.json").is_file() and (cache_dir / "model.safetensors").is_file():
+    marker = cache_dir / "dual_aeb.json"
+    if marker.is_file() and (cache_dir / "model.safetensors").is_file():
         return cache_dir
-    cache_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".tiny-build-", dir=cache_dir.parent))
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".tiny-build-", dir=cache_dir))
     try:
         build_tiny(tmp)
-        try:
-            os.replace(tmp, cache_dir)
-        except OSError:  # another process won the race, or a stale partial directory
-            if not (cache_dir / "dual_aeb.json").is_file():
-                shutil.rmtree(cache_dir, ignore_errors=True)
-                os.replace(tmp, cache_dir)
+        names = sorted(p.name for p in tmp.iterdir())
+        names.sort(key=lambda name: name == marker.name)  # the marker last
+        for name in names:
+            os.replace(tmp / name, cache_dir / name)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return cache_dir

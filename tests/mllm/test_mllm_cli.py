@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 import httpx
-from conftest import make_frames
+from mllm_helpers import make_frames
 
 from cli.main import build_parser, main
 from services.mllm_aeb.cli import settings_from_args

@@ -5,7 +5,7 @@ import base64
 
 import httpx
 import pytest
-from conftest import jpeg_bytes, live_server, make_frames
+from mllm_helpers import jpeg_bytes, live_server, make_frames
 
 from proto import Action, InferResponse
 

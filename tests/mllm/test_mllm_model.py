@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import make_frames
+from mllm_helpers import make_frames
 
 from proto import Action, Mode
 from services.mllm_aeb.frames import decode_frames
@@ -143,3 +143,15 @@ def test_loading_refuses_pickles_and_missing_dirs(tmp_path):
     (tmp_path / "pickled" / "pytorch_model.bin").write_bytes(b"not loaded")
     with pytest.raises(Exception):  # noqa: B017 - transformers' own error: no safetensors
         DualAEBModel.from_pretrained(tmp_path / "pickled")
+
+
+def test_ensure_tiny_builds_once_into_an_existing_directory(tmp_path, tiny_dir):
+    from services.mllm_aeb.tiny import ensure_tiny
+
+    cache = tmp_path / "volume"
+    cache.mkdir()  # e.g. a mounted volume: it exists and cannot be renamed onto
+    assert ensure_tiny(cache) == cache
+    assert _hashes(cache) == _hashes(tiny_dir)  # no leftovers of the build
+    stamp = (cache / "model.safetensors").stat().st_mtime_ns
+    ensure_tiny(cache)
+    assert (cache / "model.safetensors").stat().st_mtime_ns == stamp  # not rebuilt

@@ -4,7 +4,7 @@ import asyncio
 import threading
 
 import pytest
-from conftest import make_frames
+from mllm_helpers import make_frames
 
 from proto import Action, InferRequest, Mode
 from services.mllm_aeb.config import MLLMSettings
