@@ -128,3 +128,45 @@ def test_readyz_is_503_until_the_model_loads(tmp_path, monkeypatch):
         r = httpx.post(f"{url}/v1/infer", json=_body("signal"), timeout=30)
         assert r.status_code == 503
         gate.set()
+
+
+def test_a_client_that_disconnects_while_queued_is_dropped_before_compute():
+    import threading
+    import time
+
+    from proto import Action
+    from services.mllm_aeb.app import create_app
+    from services.mllm_aeb.config import MLLMSettings
+    from services.mllm_aeb.frames import Preprocessing
+    from services.mllm_aeb.jobs import Result
+
+    class Gated:
+        name = "gated"
+        preprocessing = Preprocessing(height=8, width=8)
+        gate = threading.Event()
+        seen: list[int] = []
+
+        def run_batch(self, jobs):
+            self.gate.wait(10)
+            self.seen.append(len(jobs))
+            return [Result(Action.NORMAL, 0.1) for _ in jobs]
+
+    runner = Gated()
+    settings = MLLMSettings(max_batch_size=1, max_wait_ms=0, disconnect_poll_ms=5)
+    app = create_app(settings, runner=runner)
+    with live_server(app) as url:
+        first = threading.Thread(target=lambda: httpx.post(
+            f"{url}/v1/infer", json=_body("signal", n=1), timeout=30))
+        first.start()
+        time.sleep(0.2)  # the first request holds the model
+        with pytest.raises(httpx.ReadTimeout):
+            httpx.post(f"{url}/v1/infer", json=_body("signal", n=1), timeout=0.3)
+        deadline = time.monotonic() + 5
+        while _engine(app).queue_depth and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert _engine(app).queue_depth == 0  # dropped, not waiting for the model
+        runner.gate.set()
+        first.join(10)
+        metrics = httpx.get(f"{url}/metrics").text
+    assert runner.seen == [1]
+    assert 'dual_aeb_mllm_requests_total{mode="signal",outcome="disconnected"} 1.0' in metrics
