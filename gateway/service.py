@@ -30,6 +30,7 @@ import logging
 import time
 import uuid
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -54,13 +55,25 @@ from .decision_log import DecisionLog
 from .metrics import GatewayMetrics
 from .streams import CachedVerdict, StreamState, StreamTable
 
-__all__ = ["DecideService", "MllmOutcome"]
+__all__ = ["DecideService", "MllmOutcome", "input_digest"]
 
 logger = logging.getLogger("dual_aeb.gateway")
 
 _FALLBACK = {"timeout": FallbackReason.MLLM_TIMEOUT, "error": FallbackReason.MLLM_ERROR,
              "unavailable": FallbackReason.MLLM_UNAVAILABLE}
 MLLM_CLIENT_SLACK_S = 0.25  # [s] past the MLLM's own deadline (it answers 504) we give up
+
+
+INLINE_DIGEST_BYTES = 64 * 1024  # smaller inputs are hashed inline; larger ones on a thread
+
+
+def input_digest(scene_json: bytes, frame: str | None) -> str:
+    """SHA-256 of the scene as parsed (its JSON) and the frame, as in the decision log."""
+    digest = hashlib.sha256(scene_json)
+    if frame is not None:
+        digest.update(b"\0")
+        digest.update(frame.encode("ascii", "replace"))
+    return digest.hexdigest()
 
 
 @dataclass(frozen=True, slots=True)
@@ -105,6 +118,7 @@ class DecideService:
         self.mllm_breaker = CircuitBreaker(failures=settings.breaker_failures,
                                            reset_s=settings.breaker_reset_s, clock=clock)
         self._tasks: set[asyncio.Task[MllmOutcome]] = set()  # <= mllm_max_inflight
+        self._hasher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="input-digest")
 
     # -- the request path ------------------------------------------------------------------
 
@@ -116,6 +130,12 @@ class DecideService:
         budget_ms = request.budget_ms if request.budget_ms is not None else s.budget_ms
         deadline = t0 + (budget_ms - s.margin_ms) / 1e3
         scene_json = request.scene.model_dump_json().encode()
+        digest: Future[str] | str | None = None
+        if self._log is not None:  # a large frame is hashed (GIL released) while we wait
+            if request.frame is not None and len(request.frame) > INLINE_DIGEST_BYTES:
+                digest = self._hasher.submit(input_digest, scene_json, request.frame)
+            else:
+                digest = input_digest(scene_json, request.frame)
 
         rule, rule_ms, rule_fallback = await self._rule_decision(request.scene, scene_json,
                                                                  deadline)
@@ -138,8 +158,10 @@ class DecideService:
                                      total=round(total_ms, 3)),
             reason=final.reason)
         if self._log is not None:
-            record = self._record(request, response, request_id, scene_json, budget_ms,
-                                  rule_fallback is not None, path)
+            assert digest is not None
+            record = self._record(request, response, request_id,
+                                  digest if isinstance(digest, str) else digest.result(),
+                                  budget_ms, rule_fallback is not None, path)
             try:
                 self._log.append(record)
             except OSError as exc:  # a full disk must not withhold a braking decision
@@ -282,12 +304,8 @@ class DecideService:
     # -- bookkeeping -----------------------------------------------------------------------
 
     def _record(self, request: DecideRequest, response: DecideResponse, request_id: str | None,
-                scene_json: bytes, budget_ms: float, rule_local: bool,
+                digest: str, budget_ms: float, rule_local: bool,
                 path: _MllmPath) -> dict[str, Any]:
-        digest = hashlib.sha256(scene_json)
-        if request.frame is not None:
-            digest.update(b"\0")
-            digest.update(request.frame.encode("ascii", "replace"))
         rule, mllm = response.rule, response.mllm
         return {
             "request_id": request_id or uuid.uuid4().hex,
@@ -295,7 +313,7 @@ class DecideService:
             "stream_id": request.stream_id,
             "timestamp": request.timestamp,
             "budget_ms": budget_ms,
-            "input_sha256": digest.hexdigest(),
+            "input_sha256": digest,
             "rule": {"action": rule.action, "ttc": rule.time_to_collision,
                      "agent": rule.critical_agent_id, "rule": rule.reason.rule,
                      "in_process": rule_local},
@@ -347,5 +365,6 @@ class DecideService:
         await self._rule.aclose()
         if self._mllm is not None:
             await self._mllm.aclose()
+        self._hasher.shutdown(wait=True)
         if self._log is not None:
             self._log.close()

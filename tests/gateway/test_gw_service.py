@@ -13,7 +13,7 @@ from gw_helpers import FakeMllm, FakeRule, rule_decision, scene
 from gateway.clients import LocalRuleClient
 from gateway.config import GatewaySettings
 from gateway.decision_log import DecisionLog, read_log
-from gateway.service import DecideService
+from gateway.service import DecideService, input_digest
 from proto import DecideRequest, FallbackReason, Source
 
 
@@ -223,4 +223,21 @@ def test_an_infer_request_the_mllm_would_refuse_is_not_sent() -> None:
         assert not mllm.requests and out.fallback_reason == FallbackReason.MLLM_ERROR
         assert out.action == "early_warning" and out.source == "rule"
         await svc.aclose()
+    run(body)
+
+
+def test_input_digest_in_the_log_for_small_and_large_frames(tmp_path: Path) -> None:
+    async def body() -> None:
+        log = DecisionLog(tmp_path / "d.jsonl")
+        svc = service(mllm=None, log=log)
+        frames = ["c21hbGw=", "QUFB" * 40_000]  # inline, and hashed on the thread
+        for i, frame in enumerate(frames):
+            await svc.decide(request("car", float(i), frame=frame))
+        await svc.decide(request("car", 2.0, frame=None))
+        await svc.aclose()
+        records = read_log(tmp_path / "d.jsonl")
+        scene_json = scene().model_dump_json().encode()
+        assert [r["input_sha256"] for r in records] == [
+            input_digest(scene_json, f) for f in (*frames, None)]
+        assert len({r["input_sha256"] for r in records}) == 3
     run(body)
