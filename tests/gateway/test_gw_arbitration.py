@@ -115,3 +115,23 @@ def test_arbitration_imports_without_web_or_torch() -> None:
     done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True,
                           text=True, timeout=60)
     assert done.returncode == 0, done.stdout + done.stderr
+
+
+def test_the_gateway_runs_without_torch() -> None:
+    code = """
+import sys
+sys.modules["torch"] = None          # any import of torch or transformers now fails
+sys.modules["transformers"] = None
+from fastapi.testclient import TestClient
+from cli.up import CURL_BODY
+from gateway import GatewaySettings, create_app
+settings = GatewaySettings(rule_url="http://127.0.0.1:9", mllm_url="", log_path="")
+with TestClient(create_app(settings)) as client:
+    answer = client.post("/v1/decide", json=CURL_BODY).json()
+assert answer["fallback_reason"] == "rule_service_unavailable", answer
+assert answer["action"] == "emergency_braking", answer
+print("ok")
+"""
+    done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 0 and "ok" in done.stdout, done.stdout + done.stderr
