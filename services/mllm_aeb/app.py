@@ -19,6 +19,7 @@ from pydantic import ValidationError
 
 from proto import InferRequest, InferResponse
 from services.common.http import install_common, parse_body
+from services.common.openapi import body_schema
 
 from .config import MLLMSettings
 from .engine import Engine
@@ -89,7 +90,12 @@ def create_app(settings: MLLMSettings | None = None, runner: BatchRunner | None 
     app.state.mllm = state
     install_common(app, registry=metrics.registry, ready=lambda: "service" in state)
 
-    @app.post("/v1/infer", response_model=InferResponse)
+    @app.post("/v1/infer", response_model=InferResponse,
+              openapi_extra=body_schema(app, InferRequest),
+              responses={413: {"description": "body over max_body_bytes"},
+                         422: {"description": "invalid field, or an undecodable frame"},
+                         503: {"description": "model loading, or queue full"},
+                         504: {"description": "deadline_ms passed"}})
     async def infer(request: Request) -> InferResponse:
         received = time.monotonic()
         try:

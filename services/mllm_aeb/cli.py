@@ -8,42 +8,22 @@ built into --cache-dir on first use.
 from __future__ import annotations
 
 import argparse
-import types
-import typing
-from pathlib import Path
+
+from services.common.settings import add_model_arguments
+from services.common.settings import settings_from_args as _settings_from_args
+
+from .config import MLLMSettings  # pydantic only, no torch
 
 __all__ = ["add_arguments", "run", "settings_from_args"]
 
 
-def _flag_type(annotation: object) -> type:
-    args = [a for a in typing.get_args(annotation) if a is not type(None)]
-    base = args[0] if args and typing.get_origin(annotation) in (typing.Union, types.UnionType) \
-        else annotation
-    if typing.get_origin(base) is typing.Literal:
-        return str
-    return base if base in (int, float, str, Path) else str  # type: ignore[return-value]
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from .config import MLLMSettings  # pydantic only, no torch
-
-    for name, info in MLLMSettings.model_fields.items():
-        flag = "--" + name.replace("_", "-")
-        choices = None
-        args = typing.get_args(info.annotation)
-        if typing.get_origin(info.annotation) is typing.Literal:
-            choices = list(args)
-        default = info.default if info.default_factory is None else "(computed)"
-        parser.add_argument(flag, dest=name, type=_flag_type(info.annotation), choices=choices,
-                            default=argparse.SUPPRESS,
-                            help=f"{info.description or ''} (default: {default})")
+    add_model_arguments(parser, MLLMSettings)
 
 
-def settings_from_args(args: argparse.Namespace):
-    from .config import MLLMSettings
-
-    given = {k: v for k, v in vars(args).items() if k in MLLMSettings.model_fields}
-    return MLLMSettings(**given)
+def settings_from_args(args: argparse.Namespace) -> MLLMSettings:
+    """The settings: defaults, then the environment, then the flags given."""
+    return _settings_from_args(MLLMSettings, args)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -52,5 +32,6 @@ def run(args: argparse.Namespace) -> int:
     from .app import create_app
 
     settings = settings_from_args(args)
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info",
+                access_log=False)
     return 0

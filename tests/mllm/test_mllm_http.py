@@ -170,3 +170,11 @@ def test_a_client_that_disconnects_while_queued_is_dropped_before_compute():
         metrics = httpx.get(f"{url}/metrics").text
     assert runner.seen == [1]
     assert 'dual_aeb_mllm_requests_total{mode="signal",outcome="disconnected"} 1.0' in metrics
+
+
+def test_openapi_documents_the_infer_body(served):
+    url, _ = served
+    spec = httpx.get(f"{url}/openapi.json").json()
+    body = spec["paths"]["/v1/infer"]["post"]["requestBody"]["content"]["application/json"]
+    assert body["schema"]["$ref"].endswith("/InferRequest")
+    assert "InferResponse" in spec["components"]["schemas"]
