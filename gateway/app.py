@@ -93,7 +93,11 @@ def create_app(settings: GatewaySettings | None = None, *, rule: RuleClient | No
     app.add_middleware(DecideFastPath, holder=holder, limits=limits,
                        max_body_bytes=settings.max_body_bytes, clock=clock)
 
-    @app.post("/v1/decide", response_model=DecideResponse)
+    _document_request_body(app, DecideRequest)
+
+    @app.post("/v1/decide", response_model=DecideResponse, openapi_extra={"requestBody": {
+        "required": True, "content": {"application/json": {
+            "schema": {"$ref": "#/components/schemas/DecideRequest"}}}}})
     async def decide(request: Request) -> Response:
         received_at = clock()
         body = await parse_body(request, DecideRequest, limits, settings.max_body_bytes)
@@ -106,3 +110,19 @@ def create_app(settings: GatewaySettings | None = None, *, rule: RuleClient | No
                         headers={"x-request-id": request_id})
 
     return app
+
+
+def _document_request_body(app: FastAPI, model: type[DecideRequest]) -> None:
+    """Put `model` (read by hand from the raw body, not by FastAPI) into the OpenAPI schema."""
+    base = app.openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            schema = base()
+            body = model.model_json_schema(ref_template="#/components/schemas/{model}")
+            components = schema.setdefault("components", {}).setdefault("schemas", {})
+            components.update(body.pop("$defs", {}))
+            components[model.__name__] = body
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]

@@ -158,6 +158,10 @@ def test_normal_path(urls: dict[str, str]) -> None:
         assert bad.status_code == 422 and "scene" in bad.text
         big = client.post(gw + "/v1/decide", content=b"x" * 4_100_000)
         assert big.status_code == 413
+        api = client.get(gw + "/openapi.json").json()
+        body = api["paths"]["/v1/decide"]["post"]["requestBody"]["content"]
+        assert body["application/json"]["schema"]["$ref"].endswith("/DecideRequest")
+        assert "scene" in api["components"]["schemas"]["DecideRequest"]["properties"]
 
 
 def test_interval_respected_over_a_simulated_stream(urls: dict[str, str]) -> None:
