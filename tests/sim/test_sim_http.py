@@ -36,3 +36,35 @@ def test_http_decisions_equal_in_process() -> None:
                 [(d.t, d.action) for d in local.decisions], sc.name
             assert over_http.speed == local.speed
             assert {d.source for d in over_http.decisions} == {"rule"}
+
+
+class _StandInMllm:
+    """An in-test MLLM client for the gateway: answers every window with `normal`."""
+
+    def __init__(self) -> None:
+        self.windows: list[int] = []
+
+    async def infer(self, request, *, timeout_s: float):
+        import proto
+        self.windows.append(len(request.frames))
+        return proto.InferResponse(action=proto.Action.NORMAL, brake_probability=0.1,
+                                   answers=proto.Answers(decision="Normal."), model="stand-in",
+                                   batch_size=1,
+                                   timings_ms=proto.InferTimings(queue=0.0, compute=0.0))
+
+    async def aclose(self) -> None:
+        pass
+
+
+def test_dual_over_http_sends_frames_and_gets_verdicts() -> None:
+    from sim.runner import RunnerConfig
+    mllm = _StandInMllm()
+    settings = GatewaySettings(log_path=None, budget_ms=5000.0)
+    app = create_app(settings, rule=LocalRuleClient(), mllm=mllm)
+    sc = next(s for s in suite("paper") if s.name == "paper-face-truck-60kmh-truck30")
+    with TestClient(app) as client:
+        http = HttpDecider("http://testserver", with_frames=True, name="dual", client=client)
+        log = run_scenario(sc, http, RunnerConfig(frame_width=64, frame_height=64), "dual")
+    sources = {d.source for d in log.decisions}
+    assert "mllm" in sources
+    assert mllm.windows and max(mllm.windows) == settings.window_frames
