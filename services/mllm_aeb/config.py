@@ -45,6 +45,9 @@ class MLLMSettings(BaseSettings):
     device: str = Field("auto", description="auto (cuda if available, else cpu), cpu, cuda, cuda:1")
     dtype: Literal["auto", "float32", "bfloat16", "float16"] = Field(
         "auto", description="auto: bfloat16 on a GPU that supports it, float32 on CPU")
+    torch_threads: int = Field(
+        0, ge=0, description="CPU threads for torch; 0: torch's default (all cores). 1 is "
+        "steadier on a shared machine")
 
     # generation
     max_new_tokens: int = Field(
