@@ -17,6 +17,8 @@ import threading
 from pathlib import Path
 from typing import Any
 
+from pydantic_core import to_json
+
 __all__ = ["DecisionLog", "read_log"]
 
 
@@ -44,7 +46,7 @@ class DecisionLog:
 
     def append(self, record: dict[str, Any]) -> None:
         """Write one record; when this returns, a crash of this process cannot lose it."""
-        line = (json.dumps(record, separators=(",", ":"), default=str) + "\n").encode()
+        line = to_json(record, fallback=str) + b"\n"  # pydantic-core: ~5x json.dumps
         with self._lock:
             if self._fd < 0:
                 raise RuntimeError("the decision log is closed")
