@@ -6,7 +6,8 @@
 - `DualDecider` (`sim.dual`): rule + MLLM in-process through the gateway's pure
   arbitration; `mllm_only=True` lets the MLLM decide alone (the `mllm` configuration).
 
-A decider says whether it wants frames (`wants_frame(t)`), so the runner renders only then.
+Frames travel as base64 PNG. A decider says whether it wants frames (`wants_frame(t)`), so
+the runner renders only then.
 """
 
 from __future__ import annotations

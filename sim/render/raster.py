@@ -68,12 +68,14 @@ class FrontCamera:
         self.render_image(road, snap).save(buf, format="PNG", optimize=False)
         return buf.getvalue()
 
-    def render_b64(self, road: Road, snap: Snapshot, fmt: str = "JPEG") -> str:
-        """The frame as base64 (JPEG by default: ~10x smaller than PNG on the wire)."""
+    def render_b64(self, road: Road, snap: Snapshot, fmt: str = "PNG") -> str:
+        """The frame as base64. PNG by default: these flat-shaded frames compress to a few kB
+        losslessly, while JPEG's chroma subsampling erases distant brake lights (the cue of
+        the paper's case a); JPEG is written without chroma subsampling."""
         buf = io.BytesIO()
         img = self.render_image(road, snap)
         if fmt == "JPEG":
-            img.save(buf, format="JPEG", quality=90)
+            img.save(buf, format="JPEG", quality=95, subsampling=0)
         else:
             img.save(buf, format="PNG")
         return base64.b64encode(buf.getvalue()).decode("ascii")
@@ -196,9 +198,13 @@ class FrontCamera:
             px, py = a.x + ox * c - oy * s, a.y + ox * s + oy * c
             if end == "rear":
                 rgb = (255, 40, 30) if lit else (120, 25, 25)
-                self._disc(draw, (px, py, z), 0.14 if lit else 0.1, rgb)
+                self._disc(draw, (px, py, z), 0.16 if lit else 0.1, rgb)
             else:
                 self._disc(draw, (px, py, z), 0.1, (240, 240, 210))
+        if end == "rear" and lit:  # the centre high-mounted stop lamp
+            px, py = a.x + ox * c, a.y + ox * s
+            self._disc(draw, (px, py, a.height * 0.9 if a.label != "truck" else 1.4), 0.1,
+                       (255, 40, 30))
 
     def _face(self, draw, a: ActorState, side: str) -> None:
         """A big printed face on the truck's side, centred 15 % of the length behind mid,

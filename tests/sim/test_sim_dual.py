@@ -24,7 +24,7 @@ class ScriptedMllm:
         self.calls: list[tuple[int, str]] = []
 
     def __call__(self, frames: list[str], prompt: str) -> proto.InferResponse:
-        assert all(base64.b64decode(f)[:2] == b"\xff\xd8" for f in frames)  # JPEG frames
+        assert all(base64.b64decode(f)[:8] == b"\x89PNG\r\n\x1a\n" for f in frames)  # PNG
         self.calls.append((len(frames), prompt))
         return proto.InferResponse(action=self.action, brake_probability=self.p,
                                    answers=proto.Answers(decision=f"{self.action.value}."),
@@ -70,3 +70,31 @@ def test_simulated_latency_delays_the_verdict() -> None:
     log = run_scenario(TRUCK, DualDecider(mllm, mllm_latency_s=1.0), SMALL, "dual")
     first = next(d for d in log.decisions if d.source != "rule")
     assert first.t >= 1.0 and first.source == "mllm_cached"
+
+
+def _brake_light_reader(frames: list[str], prompt: str) -> proto.InferResponse:
+    """A stand-in that reads only the brake-light cue: strongly red pixels in the newest
+    frame -> early warning. Not a model: it shows the frames carry the cue of case (a)."""
+    import io
+
+    import numpy as np
+    from PIL import Image
+    img = np.asarray(Image.open(io.BytesIO(base64.b64decode(frames[-1]))).convert("RGB"))
+    img = img.astype(int)
+    lit = int(((img[..., 0] > 220) & (img[..., 1] < 90) & (img[..., 2] < 90)).sum())
+    act = proto.Action.EARLY_WARNING if lit >= 4 else proto.Action.NORMAL
+    return proto.InferResponse(action=act, brake_probability=0.4 if lit >= 4 else 0.05,
+                               answers=proto.Answers(decision=act.value), model="brake-lights",
+                               batch_size=1,
+                               timings_ms=proto.InferTimings(queue=0.0, compute=0.0))
+
+
+def test_reading_the_brake_lights_saves_the_occluded_pedestrian() -> None:
+    case = next(s for s in paper_suite() if s.name == "paper-occluded-pedestrian-60kmh")
+    rule = run_scenario(case, RuleDecider(), config_name="rule")
+    dual = run_scenario(case, DualDecider(_brake_light_reader, mllm_interval_s=0.5,
+                                          mllm_latency_s=0.68), config_name="dual")
+    assert rule.collision is not None  # hidden until too late for the rule alone
+    assert dual.collision is None
+    first = next(d for d in dual.decisions if d.action != "normal")
+    assert first.action == "early_warning" and first.source.startswith("mllm")
