@@ -109,6 +109,13 @@ def run_case(client: httpx.Client, rule: str, gateway: str, scene_name: str, n: 
     }
 
 
+def over_budget_counter(client: httpx.Client, gateway: str) -> float:
+    for line in client.get(gateway + "/metrics").text.splitlines():
+        if line.startswith("dual_aeb_gateway_over_budget_total "):
+            return float(line.split()[1])
+    raise RuntimeError("no over_budget counter")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -150,12 +157,13 @@ def main(argv: list[str] | None = None) -> int:
             if url != mllm_urls["dead"]:
                 wait_ready(url)
 
-        results = {}
+        results, counted = {}, {}
         with httpx.Client(timeout=10) as client:
             for mllm in ("healthy", "slow", "dead"):
                 for scene in ("clear", "hazard"):
                     results[f"{mllm}/{scene}"] = run_case(client, rule, gateways[mllm], scene,
                                                           args.requests, args.budget_ms, frame)
+                counted[mllm] = over_budget_counter(client, gateways[mllm])
     finally:
         for proc in procs:
             proc.send_signal(signal.SIGTERM)
@@ -178,9 +186,12 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['gateway_p50']:.2f} | {r['gateway_p99']:.2f} | {r['gateway_max']:.2f} | "
               f"{r['added_p50']:+.2f} | {r['over_budget']} | {r['sources']} | "
               f"{r['fallbacks']} |")
+    print("gateway's own over_budget counter (both scenes, warm-up included): "
+          + ", ".join(f"{k} {v:g}" for k, v in counted.items()))
     if args.out:
         args.out.write_text(json.dumps({"machine": machine, "args": {
-            k: str(v) for k, v in vars(args).items()}, "results": results}, indent=2))
+            k: str(v) for k, v in vars(args).items()}, "results": results,
+            "gateway_over_budget": counted}, indent=2))
     return 0
 
 
