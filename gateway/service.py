@@ -186,7 +186,10 @@ class DecideService:
                                                        timeout_s=timeout)
             except (UpstreamError, TimeoutError) as exc:
                 outcome = exc.kind if isinstance(exc, UpstreamError) else "timeout"
-                self.rule_breaker.record_failure()
+                if outcome == "timeout" and timeout < s.rule_timeout_ms / 1e3:
+                    self.rule_breaker.release()  # the budget, not the service, was short
+                else:
+                    self.rule_breaker.record_failure()
             else:
                 self.rule_breaker.record_success()
                 self.metrics.rule_calls.labels("ok").inc()

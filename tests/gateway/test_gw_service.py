@@ -241,3 +241,18 @@ def test_input_digest_in_the_log_for_small_and_large_frames(tmp_path: Path) -> N
             input_digest(scene_json, f) for f in (*frames, None)]
         assert len({r["input_sha256"] for r in records}) == 3
     run(body)
+
+
+def test_tight_budgets_do_not_open_the_rule_breaker() -> None:
+    async def body() -> None:
+        slow = FakeRule(rule_decision("normal"), delay_s=0.05)
+        svc = service(rule=slow, mllm=None)
+        for i in range(5):  # 12 ms budgets leave the rule service 2 ms: too little, not sick
+            out = await svc.decide(request("car", i * 0.1, budget_ms=12))
+            assert out.fallback_reason == FallbackReason.RULE_SERVICE_UNAVAILABLE
+        assert slow.calls == 5 and svc.rule_breaker.state == 0  # still closed
+        for i in range(3):  # given its full 20 ms and still late: that opens it
+            await svc.decide(request("car", 1 + i * 0.1, budget_ms=50))
+        assert svc.rule_breaker.state == 2
+        await svc.aclose()
+    run(body)
