@@ -36,7 +36,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from proto import Action, InferResponse, RuleDecision, Source
 
-__all__ = ["SEVERITY", "ArbitrationConfig", "Final", "Verdict", "arbitrate", "rule_signal"]
+__all__ = ["SEVERITY", "ArbitrationConfig", "Final", "Verdict", "arbitrate", "is_fresh",
+           "rule_signal"]
 
 SEVERITY: dict[Action, int] = {Action.NORMAL: 0, Action.EARLY_WARNING: 1,
                                Action.EMERGENCY_BRAKING: 2}
@@ -95,6 +96,11 @@ class Final:
     verdict_fresh: bool  # a verdict was given and fresh (it decided, or the rule overrode it)
 
 
+def is_fresh(age_s: float, config: ArbitrationConfig) -> bool:
+    """Whether a verdict of this age (stream clock) still applies."""
+    return 0 <= age_s <= config.mllm_fresh_s
+
+
 def rule_signal(action: Action, config: ArbitrationConfig) -> float:
     """brake_signal derived from a rule action."""
     return {Action.NORMAL: config.rule_signal_normal,
@@ -122,7 +128,7 @@ def arbitrate(rule: RuleDecision, verdict: Verdict | None = None, *,
     x = Action(rule.action)
     if verdict is None:
         return _from_rule(rule, f"rule: {x.value}, no MLLM verdict", config, fresh=False)
-    if verdict.age_s > config.mllm_fresh_s or verdict.age_s < 0:
+    if not is_fresh(verdict.age_s, config):
         return _from_rule(rule, f"rule: {x.value}, MLLM verdict stale "
                           f"({verdict.age_s:.2f} s old, fresh <= {config.mllm_fresh_s} s)", config,
                           fresh=False)

@@ -47,7 +47,7 @@ from proto import (
     Scene,
 )
 
-from .arbitration import Verdict, arbitrate
+from .arbitration import Verdict, arbitrate, is_fresh
 from .breaker import CircuitBreaker
 from .clients import LocalRuleClient, MllmClient, RuleClient, UpstreamError
 from .config import GatewaySettings
@@ -204,8 +204,8 @@ class DecideService:
         return timestamp - state.last_call >= self.settings.mllm_interval_s
 
     def _fresh(self, verdict: CachedVerdict | None, timestamp: float) -> bool:
-        return verdict is not None and \
-            0 <= timestamp - verdict.window_end <= self.settings.mllm_fresh_s
+        return verdict is not None and is_fresh(timestamp - verdict.window_end,
+                                                self._arbitration)
 
     async def _mllm_path(self, state: StreamState, request: DecideRequest, rule: RuleDecision,
                          deadline: float) -> _MllmPath:
