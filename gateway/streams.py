@@ -57,12 +57,10 @@ class StreamState:
         self.last_timestamp = timestamp
         if frame is None:
             return
-        if self.window_frames == 1:
-            self.newest = (timestamp, frame)
-            return
-        if not self.kept or timestamp - self.kept[-1][0] >= self.spacing_s * SPACING_TOLERANCE:
-            self.kept.append((timestamp, frame))
         self.newest = (timestamp, frame)
+        if self.window_frames > 1 and (not self.kept or timestamp - self.kept[-1][0]
+                                       >= self.spacing_s * SPACING_TOLERANCE):
+            self.kept.append(self.newest)
 
     def window(self) -> tuple[list[str], float] | None:
         """(frames oldest first, newest frame's timestamp), or None before any frame."""
@@ -71,7 +69,7 @@ class StreamState:
         if self.window_frames == 1:
             return [self.newest[1]], self.newest[0]
         items = list(self.kept)
-        if items[-1][0] != self.newest[0]:
+        if items[-1] is not self.newest:
             items = items[-(self.window_frames - 1):] + [self.newest]
         else:
             items = items[-self.window_frames:]

@@ -109,3 +109,10 @@ def test_breaker_success_resets_the_count_and_release_frees_the_probe() -> None:
     assert breaker.allow()
     breaker.release()
     assert breaker.allow()
+
+
+def test_a_repeated_timestamp_still_sends_the_newest_frame() -> None:
+    state = StreamState(window_frames=5, spacing_s=0.4)
+    state.observe(1.0, "a")
+    state.observe(1.0, "b")
+    assert state.window() == (["a", "b"], 1.0)
