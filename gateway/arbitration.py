@@ -23,7 +23,7 @@ brake is true exactly when the final action is emergency_braking. brake_signal i
 brake_probability when its verdict decided (source mllm / mllm_cached), else the rule's
 action mapped through rule_signal_{normal,warning,emergency} (0.0 / 0.4 / 1.0 by default).
 
-Freshness: a verdict is fresh while `age_s <= mllm_fresh_s`, where `age_s` is the stream
+Freshness: a verdict is fresh while `0 <= age_s <= mllm_fresh_s`, where `age_s` is the stream
 clock now (the request's timestamp) minus the timestamp of the newest frame the MLLM saw:
 how old the world it describes is, however long the MLLM took.
 """
