@@ -93,3 +93,14 @@ def test_public_surface() -> None:
     import sim
     for name in sim.__all__:
         assert getattr(sim, name) is not None, name
+
+
+def test_ground_truth_hazard_label() -> None:
+    from sim.labels import ground_truth_ttc
+    ahead = Snapshot(0.0, EGO, (_veh("car", 15.0, 0.0),), {})  # 10.3 m gap at 10 m/s
+    assert ground_truth_ttc(ahead) == pytest.approx(1.1)
+    beside = Snapshot(0.0, EGO, (_veh("car", 15.0, 3.5),), {})
+    assert ground_truth_ttc(beside) is None
+    # the plan swerves into the next lane: a hazard only along the plan
+    plan = tuple((0.5 * k, 5.0 * k, min(3.5, 1.0 * k), 0.0) for k in range(1, 7))
+    assert ground_truth_ttc(beside, plan=plan) is not None
