@@ -30,7 +30,7 @@ from .agents import pack_agents, rollout_table
 from .config import RuleConfig
 from .ego import rollout_ego
 from .prompt import aeb_prompt
-from .triggers import Triggers, evaluate_triggers, n_offsets, nearby_agents
+from .triggers import Triggers, evaluate_triggers, n_offsets, nearby_agents, sweep_ego
 
 __all__ = ["assess", "drivable_area"]
 
@@ -82,10 +82,11 @@ def assess(scene: Scene, config: RuleConfig | None = None) -> RuleDecision:
     config = (config or RuleConfig()).with_params(scene.params)
     ego = rollout_ego(scene, config)
     grid = config.dt * np.arange(config.n_steps + n_offsets(config) + 1)
+    sweep = sweep_ego(ego, config)
     table = pack_agents(scene.agents)
-    nearby = nearby_agents(ego, table, config)  # (m,) indices into scene.agents
+    nearby = nearby_agents(ego, sweep, table, config)  # (m,) indices into scene.agents
     area = drivable_area(scene)
-    trig = evaluate_triggers(ego, rollout_table(table, nearby, grid), config, area)
+    trig = evaluate_triggers(ego, sweep, rollout_table(table, nearby, grid), config, area)
 
     step_trigger = trig.collision.any(axis=0) | (trig.ttc < config.ttc_threshold).any(axis=0)
     exit_steps = np.nonzero(trig.off_area_steps)[0]

@@ -34,7 +34,8 @@ from .config import RuleConfig
 from .ego import EgoRollout
 from .geometry import PoseIdx, box_corners, boxes_overlap, circles_may_touch
 
-__all__ = ["Triggers", "evaluate_triggers", "n_offsets", "nearby_agents"]
+__all__ = ["EgoSweep", "Triggers", "evaluate_triggers", "n_offsets", "nearby_agents",
+           "sweep_ego"]
 
 _REFINE_SAMPLES = 16  # contact time resolution within a step: dt / 16
 
@@ -97,7 +98,39 @@ def _offroad(agents: AgentRollout, idcs: np.ndarray, area: shapely.Geometry) -> 
     return ~shapely.intersects(hulls, area)
 
 
-def nearby_agents(ego: EgoRollout, table: AgentTable, config: RuleConfig) -> np.ndarray:
+@dataclass(frozen=True)
+class EgoSweep:
+    """The ego at each step t projected at constant velocity by offsets d = j dt (j = 0:
+    the step's own pose). Built once per assessment, shared by both phases."""
+
+    poses: np.ndarray  # (n_steps, n_off + 1, 3)
+    valid: np.ndarray  # (n_steps, n_off + 1) bool: offsets j >= 1 only while moving
+    offsets: np.ndarray  # (n_off + 1,) [s]
+    lo: np.ndarray  # (2,) bounding box of all valid projected centres
+    hi: np.ndarray  # (2,)
+
+
+def sweep_ego(ego: EgoRollout, config: RuleConfig) -> EgoSweep:
+    n_off = n_offsets(config)
+    offsets = config.dt * np.arange(n_off + 1)
+    heading = ego.poses[:, PoseIdx.HEADING]
+    step = ego.speeds[:, None] * offsets[None, :]  # (n_steps, n_off + 1) [m]
+    poses = np.empty((len(heading), n_off + 1, 3))
+    poses[..., 0] = ego.poses[:, 0, None] + step * np.cos(heading)[:, None]
+    poses[..., 1] = ego.poses[:, 1, None] + step * np.sin(heading)[:, None]
+    poses[..., 2] = heading[:, None]
+    valid = np.empty((len(heading), n_off + 1), dtype=bool)
+    valid[:, 0] = True
+    valid[:, 1:] = (ego.speeds >= config.stopped_speed)[:, None]
+    # projections are straight: the step poses and their farthest valid ends bound them
+    last = np.where(valid[:, -1], n_off, 0)
+    ends = poses[np.arange(len(heading)), last, :2]
+    xy = np.concatenate([ego.poses[:, :2], ends])
+    return EgoSweep(poses, valid, offsets, xy.min(axis=0), xy.max(axis=0))
+
+
+def nearby_agents(ego: EgoRollout, sweep: EgoSweep, table: AgentTable,
+                  config: RuleConfig) -> np.ndarray:
     """The broad phase: indices of the agents that can come near the ego at all.
 
     An agent counts when its conservative bounding box over the whole rollout (plus the
@@ -106,54 +139,34 @@ def nearby_agents(ego: EgoRollout, table: AgentTable, config: RuleConfig) -> np.
     """
     if len(table.state) == 0:
         return np.zeros(0, dtype=int)
-    d_max = config.dt * n_offsets(config)  # [s] the largest projection offset
-    heading = ego.poses[:, PoseIdx.HEADING]
-    moving = ego.speeds >= config.stopped_speed
-    reach = (ego.speeds * moving * d_max)[:, None]
-    ends = ego.poses[:, :2] + reach * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
-    swept = np.concatenate([ego.poses[:, :2], ends])
     ego_radius = 0.5 * math.hypot(ego.length, ego.width)
-    a_lo, a_hi = reach_bounds(table, float(ego.times[-1]) + d_max)
-    near = np.all((a_lo <= swept.max(axis=0) + ego_radius)
-                  & (a_hi >= swept.min(axis=0) - ego_radius), axis=1)
-    idcs = np.nonzero(near)[0]
+    a_lo, a_hi = reach_bounds(table, float(ego.times[-1] + sweep.offsets[-1]))
+    near = ((a_lo <= sweep.hi + ego_radius) & (a_hi >= sweep.lo - ego_radius)).all(axis=1)
+    idcs = near.nonzero()[0]
     behind = _from_behind(ego.poses[0], table.state[idcs, :2],
                           math.radians(config.rear_angle_deg))
     return idcs[~behind]
 
 
-def evaluate_triggers(ego: EgoRollout, agents: AgentRollout, config: RuleConfig,
-                      area: shapely.Geometry | None) -> Triggers:
+def evaluate_triggers(ego: EgoRollout, sweep: EgoSweep, agents: AgentRollout,
+                      config: RuleConfig, area: shapely.Geometry | None) -> Triggers:
     """C_t and TTC_t for the agents given (usually `nearby_agents`' rollouts); `agents`
     must cover times 0 .. (n_steps + n_offsets) dt."""
-    n_agents, n_times = agents.poses.shape[:2]
-    n_steps = len(ego.times)  # steps incl. t = 0
-    n_off = n_times - n_steps
+    n_agents = len(agents.poses)
+    n_steps, n_off1 = sweep.valid.shape  # steps incl. t = 0; offsets incl. 0
     collision = np.zeros((n_agents, n_steps), dtype=bool)
     ttc = np.full((n_agents, n_steps), np.inf)
     contact_time = np.full(n_agents, np.inf)
     off_area = _off_area(ego, area)
     if n_agents == 0:
         return Triggers(collision, ttc, contact_time, off_area)
-
-    # the ego at step t projected at constant velocity by offset d = j dt (j = 0: itself)
-    offsets = config.dt * np.arange(n_off + 1)  # (n_off + 1,)
-    heading = ego.poses[:, PoseIdx.HEADING]
-    direction = np.stack([np.cos(heading), np.sin(heading)], axis=-1)  # (n_steps, 2)
-    proj = np.empty((n_steps, n_off + 1, 3))
-    proj[..., :2] = ego.poses[:, None, :2] + (ego.speeds[:, None, None] * offsets[None, :, None]
-                                              * direction[:, None, :])
-    proj[..., 2] = heading[:, None]
-    moving = ego.speeds >= config.stopped_speed  # (n_steps,)
-    valid = np.ones((n_steps, n_off + 1), dtype=bool)  # offsets j >= 1 only while moving
-    valid[:, 1:] = moving[:, None]
-
+    proj, valid, offsets = sweep.poses, sweep.valid, sweep.offsets
     ego_radius = 0.5 * math.hypot(ego.length, ego.width)
     length, width = agents.length, agents.width
     radius = 0.5 * np.hypot(length, width)
 
     # pairs (agent, step t, offset d): projected ego vs the agent at t + d; d = 0 is C_t
-    later = np.arange(n_steps)[:, None] + np.arange(n_off + 1)[None, :]  # (n_steps, n_off + 1)
+    later = np.arange(n_steps)[:, None] + np.arange(n_off1)[None, :]  # (n_steps, n_off + 1)
     future = agents.poses[:, later]  # (n_agents, n_steps, n_off + 1, 3)
     cand = circles_may_touch(proj[None, ..., :2], ego_radius, future[..., :2],
                              radius[:, None, None]) & valid[None]

@@ -37,7 +37,7 @@ def test_reach_bounds_hold_every_rolled_out_box(agents: tuple, horizon: float) -
 def test_the_broad_phase_never_changes_a_decision(scene: Scene) -> None:
     filtered = assess(scene)
 
-    def everyone(ego, table, config):  # noqa: ANN001, ANN202  (no broad phase at all)
+    def everyone(ego, sweep, table, config):  # noqa: ANN001, ANN202  (no broad phase at all)
         idcs = np.arange(len(table.state))
         behind = triggers_module._from_behind(ego.poses[0], table.state[idcs, :2],
                                               np.radians(config.rear_angle_deg))
@@ -58,5 +58,7 @@ def test_far_agents_are_dropped() -> None:
     sc = scene(10.0, [vehicle("near", 20.0, 0.0), vehicle("far", 300.0, 0.0),
                       vehicle("beside", 10.0, 40.0), vehicle("behind", -30.0, 0.0)])
     config = RuleConfig()
-    near = triggers_module.nearby_agents(rollout_ego(sc, config), pack_agents(sc.agents), config)
+    ego = rollout_ego(sc, config)
+    near = triggers_module.nearby_agents(ego, triggers_module.sweep_ego(ego, config),
+                                         pack_agents(sc.agents), config)
     assert [sc.agents[i].id for i in near] == ["near"]
