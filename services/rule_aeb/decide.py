@@ -48,14 +48,16 @@ class _Candidate:
 
 
 def drivable_area(scene: Scene) -> shapely.Geometry | None:
-    """The union of the scene's drivable-area polygons (repaired if self-intersecting)."""
+    """The union of the scene's drivable-area polygons (repaired if self-intersecting).
+
+    Not prepared: it serves one or two predicates per assessment, fewer than preparing pays
+    for (measured: preparing costs more than the predicates it speeds up here).
+    """
     if not scene.drivable_area:
         return None
     polys = shapely.make_valid(shapely.polygons([np.asarray(r, dtype=float)
                                                  for r in scene.drivable_area]))
-    area = shapely.union_all(polys)
-    shapely.prepare(area)
-    return area
+    return polys[0] if len(polys) == 1 else shapely.union_all(polys)
 
 
 def _earliest(trig: Triggers, times: np.ndarray, bound: float, rule: str,
