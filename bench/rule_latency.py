@@ -5,7 +5,8 @@
 Compute is `assess(scene)` on an already-validated scene (rollout, triggers, decision,
 prompt). The round trip is a keep-alive `httpx.Client` POSTing the scene's JSON to a live
 `dual-aeb serve rule` process on 127.0.0.1, one request at a time: parsing, validation,
-compute and serialisation included. Scenes: `bench.scenes.road_scene` (15 steps of 0.2 s).
+compute and serialisation included. Scenes: `bench.scenes.road_scene` (15 steps of 0.2 s),
+half of the agents with a 6-point prediction; one column repeats compute with none.
 """
 
 from __future__ import annotations
@@ -41,8 +42,8 @@ def percentiles(samples: list[float]) -> tuple[float, float]:
     return float(np.percentile(arr, 50)), float(np.percentile(arr, 99))
 
 
-def time_compute(n_agents: int, repeats: int) -> tuple[float, float]:
-    scene = road_scene(n_agents)
+def time_compute(n_agents: int, repeats: int, predictions: bool = True) -> tuple[float, float]:
+    scene = road_scene(n_agents, predictions=predictions)
     for _ in range(50):
         assess(scene)
     samples = []
@@ -84,14 +85,16 @@ def main(argv: list[str] | None = None) -> int:
     with contextlib.nullcontext(args.url) if args.url else serve("rule") as url:
         for n in args.agents:
             c50, c99 = time_compute(n, args.repeats)
+            k50, _ = time_compute(n, args.repeats, predictions=False)
             h50, h99 = time_http(url, n, args.http_repeats)
-            rows.append((n, c50, c99, h50, h99))
+            rows.append((n, c50, c99, k50, h50, h99))
     print(f"Rule AEB latency; {machine()}; 15 steps of 0.2 s; road_scene(seed 0)")
     print()
-    print("| agents | compute p50 (ms) | compute p99 (ms) | HTTP p50 (ms) | HTTP p99 (ms) |")
-    print("|---:|---:|---:|---:|---:|")
-    for n, c50, c99, h50, h99 in rows:
-        print(f"| {n} | {c50:.3f} | {c99:.3f} | {h50:.3f} | {h99:.3f} |")
+    print("| agents | compute p50 (ms) | compute p99 (ms) | compute p50, no predictions (ms) "
+          "| HTTP p50 (ms) | HTTP p99 (ms) |")
+    print("|---:|---:|---:|---:|---:|---:|")
+    for n, c50, c99, k50, h50, h99 in rows:
+        print(f"| {n} | {c50:.3f} | {c99:.3f} | {k50:.3f} | {h50:.3f} | {h99:.3f} |")
     return 0
 
 

@@ -15,7 +15,7 @@ LANES_Y = (-7.0, -3.5, 0.0, 3.5, 7.0)  # [m] lane centres; y > 0 carries oncomin
 SIDEWALK_Y = 10.5  # [m]
 
 
-def _agent(i: int, rng: np.random.Generator) -> Agent:
+def _agent(i: int, rng: np.random.Generator, predictions: bool) -> Agent:
     kind = ("vehicle", "vehicle", "vehicle", "pedestrian", "cyclist", "static")[i % 6]
     x = float(rng.uniform(-60.0, 150.0))
     if kind == "vehicle":
@@ -33,7 +33,7 @@ def _agent(i: int, rng: np.random.Generator) -> Agent:
         y, heading, speed, size = float(rng.choice([-1, 1]) * 9.0), 0.0, 0.0, (4.5, 1.8)
     heading += float(rng.normal(0, 0.03))
     prediction = None
-    if i % 2 == 0:
+    if predictions and i % 2 == 0:
         prediction = [PredictedPose(t=0.5 * k, x=x + speed * 0.5 * k * np.cos(heading),
                                     y=y + speed * 0.5 * k * np.sin(heading), heading=heading)
                       for k in range(1, 7)]
@@ -41,12 +41,13 @@ def _agent(i: int, rng: np.random.Generator) -> Agent:
                  length=size[0], width=size[1], prediction=prediction)
 
 
-def road_scene(n_agents: int, seed: int = 0, ego_speed: float = 12.0) -> Scene:
+def road_scene(n_agents: int, seed: int = 0, ego_speed: float = 12.0,
+               predictions: bool = True) -> Scene:
     """A reproducible scene with `n_agents` agents (the first one the lead vehicle)."""
     rng = np.random.default_rng(seed)
     agents = [Agent(id="lead", category="vehicle", x=30.0, y=0.0, heading=0.0, speed=10.0,
                     length=4.6, width=1.9)] if n_agents else []
-    agents += [_agent(i, rng) for i in range(1, n_agents)]
+    agents += [_agent(i, rng, predictions) for i in range(1, n_agents)]
     # keep the ego's own spot clear
     agents = [a for a in agents if not (abs(a.x) < 8 and abs(a.y) < 2.5)]
     plan = [PlanPoint(t=0.5 * k, x=ego_speed * 0.5 * k, y=0.0) for k in range(1, 7)]
