@@ -3,7 +3,7 @@
     python -m bench.rule_latency [--agents 0 10 50 100 200] [--repeats 2000] [--http-repeats 1000]
 
 Compute is `assess(scene)` on an already-validated scene (rollout, triggers, decision,
-prompt). The round trip is a keep-alive `httpx.Client` POSTing the scene's JSON to a live
+prompt). The round trip is a keep-alive `http.client` connection POSTing the scene's JSON to a live
 `dual-aeb serve rule` process on 127.0.0.1, one request at a time: parsing, validation,
 compute and serialisation included. Scenes: `bench.scenes.road_scene` (15 steps of 0.2 s),
 half of the agents with a 6-point prediction; one column repeats compute with none.
@@ -14,11 +14,12 @@ from __future__ import annotations
 import argparse
 import contextlib
 import gc
+import http.client
 import os
 import platform
 import time
+from urllib.parse import urlsplit
 
-import httpx
 import numpy as np
 
 from bench.live import serve
@@ -59,16 +60,30 @@ def time_compute(n_agents: int, repeats: int, predictions: bool = True) -> tuple
 
 
 def time_http(url: str, n_agents: int, repeats: int) -> tuple[float, float]:
+    """Round trips on one keep-alive connection of the standard library's `http.client`
+    (httpx adds about 1 ms of its own per request here, which would be the client's cost)."""
     body = road_scene(n_agents).model_dump_json(exclude_none=True).encode()
+    parts = urlsplit(url)
+    conn = http.client.HTTPConnection(parts.hostname, parts.port, timeout=10)
     headers = {"content-type": "application/json"}
+
+    def post() -> None:
+        conn.request("POST", "/v1/assess", body=body, headers=headers)
+        response = conn.getresponse()
+        response.read()
+        if response.status != 200:
+            raise RuntimeError(f"status {response.status}")
+
     samples = []
-    with httpx.Client(base_url=url, timeout=10) as client:
+    try:
         for _ in range(50):
-            client.post("/v1/assess", content=body, headers=headers).raise_for_status()
+            post()
         for _ in range(repeats):
             start = time.perf_counter()
-            client.post("/v1/assess", content=body, headers=headers).raise_for_status()
+            post()
             samples.append(time.perf_counter() - start)
+    finally:
+        conn.close()
     return percentiles(samples)
 
 
