@@ -40,7 +40,8 @@ def create_app(settings: RuleServiceSettings | None = None) -> FastAPI:
     compute = Histogram("dual_aeb_rule_compute_seconds", "Rule core time per assessment",
                         buckets=_LATENCY_BUCKETS, registry=registry)
     request_time = Histogram("dual_aeb_rule_request_seconds",
-                             "Time from body received to answer ready, parsing included",
+                             "Time from reading the body to the answer ready: parsing, validation, "
+                             "compute and serialisation",
                              buckets=_LATENCY_BUCKETS, registry=registry)
     decisions = Counter("dual_aeb_rule_decisions_total", "Decisions by action",
                         ["action"], registry=registry)
@@ -57,8 +58,8 @@ def create_app(settings: RuleServiceSettings | None = None) -> FastAPI:
               responses={413: {"description": "body too large"},
                          422: {"description": "invalid scene; names the field"}})
     async def assess_route(request: Request) -> Response:
-        scene = await parse_body(request, Scene, settings.limits, settings.max_body_bytes)
         start = time.perf_counter()
+        scene = await parse_body(request, Scene, settings.limits, settings.max_body_bytes)
         decision = assess(scene, settings.core)
         compute.observe(decision.compute_ms / 1e3)
         decisions.labels(decision.action.value).inc()
