@@ -3,18 +3,9 @@
 from __future__ import annotations
 
 import asyncio
-import contextlib
-import os
-import signal
-import socket
-import subprocess
-import sys
-import time
-from collections.abc import Iterator
 from pathlib import Path
 
-import httpx
-
+from bench.live import free_port, live, wait_ready  # noqa: F401  (one copy, shared)
 from gateway.clients import UpstreamTimeout, UpstreamUnavailable
 from proto import (
     Action,
@@ -112,46 +103,6 @@ class FakeMllm:
 
     async def aclose(self) -> None:
         return None
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-def wait_ready(url: str, proc: subprocess.Popen | None = None, timeout_s: float = 30.0) -> None:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if proc is not None and proc.poll() is not None:
-            raise RuntimeError(f"{proc.args} exited with {proc.returncode}")
-        with contextlib.suppress(httpx.HTTPError):
-            if httpx.get(url + "/readyz", timeout=1.0).status_code == 200:
-                return
-        time.sleep(0.05)
-    raise TimeoutError(f"{url} not ready in {timeout_s} s")
-
-
-@contextlib.contextmanager
-def live(args: list[str], port: int, *, env: dict | None = None,
-         timeout_s: float = 30.0) -> Iterator[subprocess.Popen]:
-    """A server process (python -m ...) on 127.0.0.1:port, ready, stopped on exit."""
-    proc = subprocess.Popen([sys.executable, "-m", *args], cwd=REPO,
-                            env={**os.environ, "PYTHONPATH": str(REPO), **(env or {})},
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        wait_ready(f"http://127.0.0.1:{port}", proc, timeout_s)
-        yield proc
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        if proc.stderr is not None:
-            proc.stderr.close()
 
 
 def rule_server_args(port: int) -> list[str]:
