@@ -12,6 +12,7 @@ from typing import Annotated
 from pydantic import BaseModel, ConfigDict, Field
 
 __all__ = [
+    "MIN_TIME_STEP",
     "Action",
     "Category",
     "Finite",
@@ -27,7 +28,9 @@ Finite = Annotated[float, Field(allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 Size = Annotated[float, Field(gt=0, le=100, allow_inf_nan=False, description="[m] box size")]
-Time = Annotated[float, Field(gt=0, le=60, allow_inf_nan=False, description="[s] from now")]
+MIN_TIME_STEP = 1e-3  # [s] plan and prediction times lie at least this far apart (and from 0)
+Time = Annotated[float, Field(ge=MIN_TIME_STEP, le=60, allow_inf_nan=False,
+                              description="[s] from now, at least 1 ms ahead")]
 
 
 class StrictModel(BaseModel):

@@ -6,7 +6,16 @@ from typing import Annotated, Literal
 
 from pydantic import Field, ValidationInfo, field_validator, model_validator
 
-from .common import Category, Finite, NonNegative, Positive, Size, StrictModel, Time
+from .common import (
+    MIN_TIME_STEP,
+    Category,
+    Finite,
+    NonNegative,
+    Positive,
+    Size,
+    StrictModel,
+    Time,
+)
 from .limits import check_cap
 
 __all__ = [
@@ -30,8 +39,9 @@ Accel = Annotated[float, Field(ge=-50, le=50, allow_inf_nan=False, description="
 
 def _strictly_increasing(times: list[float], what: str) -> None:
     for earlier, later in zip(times, times[1:], strict=False):
-        if later <= earlier:
-            raise ValueError(f"{what} times must be strictly increasing ({earlier} then {later})")
+        if later - earlier < MIN_TIME_STEP * (1 - 1e-9):  # 1 ms spacing survives rounding
+            raise ValueError(f"{what} times must increase by at least {MIN_TIME_STEP} s "
+                             f"({earlier} then {later})")
 
 
 class Ego(StrictModel):

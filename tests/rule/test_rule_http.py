@@ -62,6 +62,8 @@ def _raw_with(path: list[str | int], literal: str) -> bytes:
     (_with(["agents", 0, "category"], "truck"), ["body", "agents", 0, "category"]),
     (_with(["plan", 1, "t"], 0.5), ["body", "plan"]),
     (_with(["plan", 0, "t"], -1.0), ["body", "plan", 0, "t"]),
+    (_with(["plan", 0, "t"], 1e-320), ["body", "plan", 0, "t"]),
+    (_with(["plan", 1, "t"], 0.5000001), ["body", "plan"]),
     (_with(["agents", 0, "speed"], "fast"), ["body", "agents", 0, "speed"]),
     (_with(["agents", 0, "prediction"], []), ["body", "agents", 0, "prediction"]),
     (_with(["drivable_area"], [[[0, 0], [1, 1]]]), ["body", "drivable_area", 0]),

@@ -74,3 +74,36 @@ def test_any_finite_scene_is_answered_the_same_way_twice(scene: Scene) -> None:
     if scene.params.policy == "paper":
         assert first.brake == bool(first.trigger_times)
     assert first.aeb_prompt.startswith("Initial decision: ")
+
+
+far = st.floats(-1e5, 1e5, allow_nan=False)
+
+
+@st.composite
+def extreme_scenes(draw: st.DrawFn) -> Scene:
+    """The contract's limits themselves: far coordinates, 1 ms apart plan points, top speeds."""
+    steps_ms = draw(st.lists(st.sampled_from([1, 2, 500]), min_size=1, max_size=6))
+    plan = [PlanPoint(t=sum(steps_ms[:k + 1]) / 1000, x=draw(far), y=draw(far))
+            for k in range(len(steps_ms))]
+    agents = [Agent(id=f"a{i}", category="vehicle", x=draw(far), y=draw(far),
+                    heading=draw(st.floats(-100, 100)), speed=draw(st.floats(0, 100)),
+                    acceleration=draw(st.floats(-50, 50)), yaw_rate=draw(st.floats(-10, 10)),
+                    length=draw(st.floats(0.01, 100)), width=draw(st.floats(0.01, 100)))
+              for i in range(draw(st.integers(0, 4)))]
+    ego = Ego(x=draw(far), y=draw(far), heading=draw(st.floats(-100, 100)),
+              speed=draw(st.floats(0, 100)), acceleration=draw(st.floats(-50, 50)),
+              length=draw(st.floats(0.5, 100)), width=draw(st.floats(0.01, 100)))
+    return Scene(ego=ego, agents=agents, plan=plan,
+                 params=RuleParams(**draw(st.sampled_from([
+                     {"dt": 0.01, "horizon": 0.01}, {"dt": 0.01, "horizon": 2.0},
+                     {"dt": 0.2, "horizon": 3.0}, {"dt": 0.2, "horizon": 10.0},
+                     {"dt": 1.0, "horizon": 10.0}]))))
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(extreme_scenes())
+def test_scenes_at_the_contracts_limits_give_finite_answers(scene: Scene) -> None:
+    decision = assess(scene)  # numpy warnings are errors in the test run
+    assert decision.time_to_collision is None or math.isfinite(decision.time_to_collision)
+    assert all(math.isfinite(t) for t in decision.trigger_times)
+    decision.model_dump_json()
