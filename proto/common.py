@@ -7,12 +7,14 @@ physical quantity carries its unit in the field's description.
 from __future__ import annotations
 
 from enum import StrEnum
-from typing import Annotated
+from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field
+from pydantic_core import PydanticUndefined
 
 __all__ = [
     "MIN_TIME_STEP",
+    "finite",
     "Action",
     "Category",
     "Finite",
@@ -24,12 +26,17 @@ __all__ = [
     "Time",
 ]
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
-Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
-Size = Annotated[float, Field(gt=0, le=100, allow_inf_nan=False, description="[m] box size")]
+def finite(default: Any = PydanticUndefined, **constraints: Any) -> Any:
+    """A field for a finite JSON number: NaN, infinities, strings and booleans are refused."""
+    return Field(default, allow_inf_nan=False, strict=True, **constraints)
+
+
+Finite = Annotated[float, finite()]
+NonNegative = Annotated[float, finite(ge=0)]
+Positive = Annotated[float, finite(gt=0)]
+Size = Annotated[float, finite(gt=0, le=100, description="[m] box size")]
 MIN_TIME_STEP = 1e-3  # [s] plan and prediction times lie at least this far apart (and from 0)
-Time = Annotated[float, Field(ge=MIN_TIME_STEP, le=60, allow_inf_nan=False,
+Time = Annotated[float, finite(ge=MIN_TIME_STEP, le=60,
                               description="[s] from now, at least 1 ms ahead")]
 
 

@@ -6,7 +6,7 @@ from enum import StrEnum
 
 from pydantic import Field, ValidationInfo, field_validator
 
-from .common import Action, StrictModel
+from .common import Action, StrictModel, finite
 from .limits import DEFAULT_LIMITS
 from .mllm import InferResponse
 from .rule import RuleDecision
@@ -30,10 +30,10 @@ class FallbackReason(StrEnum):
 
 class DecideRequest(StrictModel):
     stream_id: str = Field(min_length=1, max_length=128)
-    timestamp: float = Field(ge=0, allow_inf_nan=False, description="[s] stream clock")
+    timestamp: float = finite(ge=0, description="[s] stream clock")
     scene: Scene
     frame: str | None = Field(None, min_length=1, description="base64 JPEG or PNG")
-    budget_ms: float | None = Field(None, gt=0, le=60_000, allow_inf_nan=False,
+    budget_ms: float | None = finite(None, gt=0, le=60_000,
                                     description="[ms] answer within this; default: gateway's")
 
     @field_validator("frame")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pydantic import Field, ValidationInfo, field_validator
 
-from .common import Action, Mode, StrictModel
+from .common import Action, Mode, StrictModel, finite
 from .limits import DEFAULT_LIMITS
 
 __all__ = ["Answers", "InferRequest", "InferResponse", "InferTimings"]
@@ -15,7 +15,7 @@ class InferRequest(StrictModel):
     frames: list[str] = Field(min_length=1, description="base64 JPEG or PNG, oldest first")
     aeb_prompt: str = Field("", description="the rule decision in words")
     mode: Mode = Mode.DECISION
-    deadline_ms: float | None = Field(None, gt=0, le=600_000, allow_inf_nan=False,
+    deadline_ms: float | None = finite(None, gt=0, le=600_000,
                                       description="[ms] budget from receipt")
 
     @field_validator("frames")

@@ -4,17 +4,17 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
+import shapely
 from pydantic import Field, ValidationInfo, field_validator, model_validator
 
 from .common import (
     MIN_TIME_STEP,
     Category,
     Finite,
-    NonNegative,
-    Positive,
     Size,
     StrictModel,
     Time,
+    finite,
 )
 from .limits import check_cap
 
@@ -30,11 +30,14 @@ __all__ = [
 
 Vertex = Annotated[list[Finite], Field(min_length=2, max_length=2, description="[m] (x, y)")]
 Ring = Annotated[list[Vertex], Field(min_length=3, description="exterior ring, >= 3 vertices")]
-Heading = Annotated[float, Field(ge=-100.0, le=100.0, allow_inf_nan=False,
+Heading = Annotated[float, finite(ge=-100.0, le=100.0,
                                  description="[rad] counter-clockwise from +x")]
-Coordinate = Annotated[float, Field(ge=-1e5, le=1e5, allow_inf_nan=False, description="[m]")]
-Speed = Annotated[float, Field(ge=0, le=100, allow_inf_nan=False, description="[m/s]")]
-Accel = Annotated[float, Field(ge=-50, le=50, allow_inf_nan=False, description="[m/s^2]")]
+Coordinate = Annotated[float, finite(ge=-1e5, le=1e5, description="[m]")]
+Speed = Annotated[float, finite(ge=0, le=100, description="[m/s]")]
+Accel = Annotated[float, finite(ge=-50, le=50, description="[m/s^2]")]
+# TTC bounds and the emergency time: beyond 5 s no AEB rule applies (NCAP warns at 1.7 s), and
+# the projection offsets they imply (up to 5 s / dt) bound the work of one request
+TtcBound = Annotated[float, finite(gt=0, le=5.0)]
 
 
 def _strictly_increasing(times: list[float], what: str) -> None:
@@ -83,7 +86,7 @@ class Agent(StrictModel):
     heading: Heading
     speed: Speed = 0.0
     acceleration: Accel = 0.0
-    yaw_rate: Annotated[float, Field(ge=-10, le=10, allow_inf_nan=False)] = Field(
+    yaw_rate: Annotated[float, finite(ge=-10, le=10)] = Field(
         0.0, description="[rad/s]")
     length: Size
     width: Size
@@ -111,23 +114,17 @@ class PlanPoint(StrictModel):
 class RuleParams(StrictModel):
     """Per-request overrides of the rule service's configuration; unset means the default."""
 
-    dt: Annotated[float, Field(ge=0.01, le=1.0, allow_inf_nan=False)] | None = Field(
-        None, description="[s] rollout step")
-    horizon: Annotated[float, Field(gt=0, le=10.0, allow_inf_nan=False)] | None = Field(
+    dt: Annotated[float, finite(ge=0.05, le=1.0)] | None = Field(
+        None, description="[s] rollout step (at most 200 steps over a 10 s horizon)")
+    horizon: Annotated[float, finite(gt=0, le=10.0)] | None = Field(
         None, description="[s] rollout horizon")
     policy: Literal["paper", "graded"] | None = Field(
         None, description="paper: Algorithm 1 (brake iff any trigger); graded: three actions")
-    ttc_threshold: Positive | None = Field(None, description="[s] t_threshold of Algorithm 1")
-    warning_ttc: Positive | None = Field(None, description="[s] looser TTC for early warning")
-    emergency_time: NonNegative | None = Field(
+    ttc_threshold: TtcBound | None = Field(None, description="[s] t_threshold of Algorithm 1")
+    warning_ttc: TtcBound | None = Field(None, description="[s] looser TTC for early warning")
+    emergency_time: TtcBound | None = Field(
         None, description="[s] graded: brake when the infraction is at most this far ahead")
     brake_on_drivable_area_exit: bool | None = None
-
-    @model_validator(mode="after")
-    def _steps_bounded(self) -> RuleParams:
-        if self.dt is not None and self.horizon is not None and self.horizon / self.dt > 200:
-            raise ValueError("horizon / dt must be at most 200 steps")
-        return self
 
 
 class Scene(StrictModel):
@@ -157,9 +154,15 @@ class Scene(StrictModel):
     @classmethod
     def _area_ok(cls, value: list[list[list[float]]] | None,
                  info: ValidationInfo) -> list[list[list[float]]] | None:
+        """Simple rings with an area only: repairing a self-intersecting ring costs time that
+        grows steeply with its vertices, and a degenerate one would hide every agent."""
         if value is None:
             return value
         check_cap(value, info, "max_polygons")
-        for ring in value:
+        for i, ring in enumerate(value):
             check_cap(ring, info, "max_polygon_vertices")
+            polygon = shapely.Polygon(ring)
+            if not shapely.is_valid(polygon) or polygon.area <= 0.0:
+                raise ValueError(f"polygon {i} is not a simple ring with an area: "
+                                 f"{shapely.is_valid_reason(polygon)}")
         return value

@@ -20,7 +20,8 @@ class RuleConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     # rollout
-    dt: float = Field(0.2, gt=0, le=1.0, description="[s] step of Algorithm 1 (the paper's dt)")
+    dt: float = Field(0.2, ge=0.05, le=1.0,
+                      description="[s] step of Algorithm 1 (the paper's dt)")
     horizon: float = Field(3.0, gt=0, le=10.0,
                            description="[s] the plan's span for VAD / UniAD / Bench2Drive")
     wheelbase_ratio: float = Field(0.6, gt=0, lt=1,
@@ -39,9 +40,9 @@ class RuleConfig(BaseModel):
                               "critically damped speed tracking a = a_ref + 2w dv + w^2 ds")
 
     # triggers (Algorithm 1)
-    ttc_threshold: float = Field(0.95, gt=0,
+    ttc_threshold: float = Field(0.95, gt=0, le=5.0,
                                  description="[s] t_threshold: nuPlan's TTC bound")
-    warning_ttc: float = Field(1.7, gt=0,
+    warning_ttc: float = Field(1.7, gt=0, le=5.0,
                                description="[s] Euro NCAP: a warning later than TTC 1.7 s "
                                "scores red, so warn on TTC_t below this")
     stopped_speed: float = Field(0.05, ge=0,
@@ -57,7 +58,7 @@ class RuleConfig(BaseModel):
     policy: Literal["paper", "graded"] = Field(
         "graded", description="paper: brake iff any trigger (Algorithm 1); graded: emergency "
         "within emergency_time, early warning for later triggers")
-    emergency_time: float = Field(2.0, ge=0,
+    emergency_time: float = Field(2.0, ge=0, le=5.0,
                                   description="[s] NAVSIM's emergency-brake reference brakes "
                                   "when the time to infraction is at most 2.0 s")
 

@@ -22,9 +22,9 @@ class RuleServiceSettings(BaseSettings):
 
     host: str = Field("127.0.0.1", description="bind address")
     port: int = Field(8101, ge=0, le=65535, description="bind port")
-    max_body_bytes: int = Field(1_048_576, ge=1024,
-                                description="[bytes] larger bodies get 413 (256 agents with "
-                                "predictions fit in about 200 KB)")
+    max_body_bytes: int = Field(4_194_304, ge=1024,
+                                description="[bytes] larger bodies get 413 (the largest scene "
+                                "the caps admit, 256 agents x 64 predicted poses, is ~1.4 MB)")
     log_level: str = Field("warning", description="uvicorn log level")
     limits: Limits = Field(default_factory=Limits)
     core: RuleConfig = Field(default_factory=RuleConfig)

@@ -51,7 +51,11 @@ def scenes(draw: st.DrawFn) -> Scene:
     n = draw(st.integers(0, 12))
     area = None
     if draw(st.booleans()):
-        area = [[[draw(coord), draw(coord)] for _ in range(draw(st.integers(3, 6)))]]
+        cx, cy, angle = draw(coord), draw(coord), draw(heading)
+        half_l, half_w = draw(st.floats(0.5, 300)), draw(st.floats(0.5, 300))
+        corners = [(half_l, half_w), (-half_l, half_w), (-half_l, -half_w), (half_l, -half_w)]
+        area = [[[cx + math.cos(angle) * u - math.sin(angle) * v,
+                  cy + math.sin(angle) * u + math.cos(angle) * v] for u, v in corners]]
     dt = draw(st.sampled_from([0.1, 0.2, 0.5]))
     params = RuleParams(dt=dt, horizon=draw(st.sampled_from([1.0, 3.0, 5.0])),
                         policy=draw(st.sampled_from(["paper", "graded"])))
@@ -95,7 +99,7 @@ def extreme_scenes(draw: st.DrawFn) -> Scene:
               length=draw(st.floats(0.5, 100)), width=draw(st.floats(0.01, 100)))
     return Scene(ego=ego, agents=agents, plan=plan,
                  params=RuleParams(**draw(st.sampled_from([
-                     {"dt": 0.01, "horizon": 0.01}, {"dt": 0.01, "horizon": 2.0},
+                     {"dt": 0.05, "horizon": 0.01}, {"dt": 0.05, "horizon": 10.0},
                      {"dt": 0.2, "horizon": 3.0}, {"dt": 0.2, "horizon": 10.0},
                      {"dt": 1.0, "horizon": 10.0}]))))
 
