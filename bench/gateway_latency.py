@@ -130,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, help="write the results as JSON here")
     args = parser.parse_args(argv)
 
-    frame = base64.b64encode(random.randbytes(args.frame_bytes)).decode()
+    frame = base64.b64encode(b"\x89PNG\r\n\x1a\n" + random.randbytes(args.frame_bytes)).decode()
     procs: list[subprocess.Popen] = []
     tmp = Path(tempfile.mkdtemp(prefix="gw-bench-"))
     try:

@@ -62,7 +62,8 @@ class ArbitrationConfig(BaseModel):
     allow_deescalation: bool = Field(True, description="the MLLM may lower the rule's action "
                                      "(the paper's face printed on a truck)")
     deescalate_unseen: bool = Field(False, description="let a verdict lower a rule action more "
-                                    "severe than the one in the prompt it answered")
+                                    "severe than the one in the prompt it answered, or one "
+                                    "raised for another critical agent")
     rule_signal_normal: float = Field(0.0, ge=0, le=1,
                                       description="brake_signal when the rule's normal stands")
     rule_signal_warning: float = Field(0.4, ge=0, le=1,
@@ -82,6 +83,7 @@ class Verdict:
     age_s: float  # [s] stream clock now minus the newest frame the MLLM saw
     cached: bool = False  # an earlier request's call (source mllm_cached), not this one's
     judged_action: Action | None = None  # the rule action in the prompt it answered
+    judged_agent_id: str | None = None  # the rule's critical agent in that prompt
 
 
 @dataclass(frozen=True, slots=True)
@@ -164,4 +166,9 @@ def arbitrate(rule: RuleDecision, verdict: Verdict | None = None, *,
             and SEVERITY[Action(judged)] < SEVERITY[x]:
         return _from_rule(rule, f"rule: {x.value}; the {word} judged a {Action(judged).value} "
                           f"prompt and may not lower a worse one to {y.value}", config)
+    if not config.deescalate_unseen and judged is not None \
+            and verdict.judged_agent_id != rule.critical_agent_id:
+        return _from_rule(rule, f"rule: {x.value} for {rule.critical_agent_id}; the {word} "
+                          f"judged {verdict.judged_agent_id or 'no agent'} and may not lower it "
+                          f"to {y.value}", config)
     return mllm_decides(f"{word} de-escalates {x.value} -> {y.value}")

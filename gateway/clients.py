@@ -58,6 +58,12 @@ class UpstreamFailed(UpstreamError):
     kind = "error"
 
 
+class UpstreamRejected(UpstreamFailed):
+    """The upstream answered 4xx: it is healthy and refused this request's input."""
+
+    kind = "rejected"
+
+
 class RuleClient(Protocol):
     async def assess(self, scene: Scene, *, scene_json: bytes | None = None,
                      timeout_s: float) -> RuleDecision:
@@ -91,6 +97,8 @@ def _check_status(status: int, content: bytes, what: str) -> None:
         raise UpstreamTimeout(f"{what}: 504 {detail}")
     if status == 503:
         raise UpstreamUnavailable(f"{what}: 503 {detail}")
+    if 400 <= status < 500:
+        raise UpstreamRejected(f"{what}: {status} {detail}")
     raise UpstreamFailed(f"{what}: {status} {detail}")
 
 

@@ -60,6 +60,7 @@ __all__ = ["DecideService", "MllmOutcome", "input_digest"]
 logger = logging.getLogger("dual_aeb.gateway")
 
 _FALLBACK = {"timeout": FallbackReason.MLLM_TIMEOUT, "error": FallbackReason.MLLM_ERROR,
+             "rejected": FallbackReason.MLLM_ERROR,
              "unavailable": FallbackReason.MLLM_UNAVAILABLE}
 MLLM_CLIENT_SLACK_S = 0.25  # [s] past the MLLM's own deadline (it answers 504) we give up
 
@@ -250,14 +251,16 @@ class DecideService:
                     fresh = outcome.verdict
                     assert fresh is not None
                     path.verdict = Verdict(fresh.response, request.timestamp - fresh.window_end,
-                                           cached=False, judged_action=fresh.judged_action)
+                                           cached=False, judged_action=fresh.judged_action,
+                                           judged_agent_id=fresh.judged_agent_id)
                     return path
                 if outcome.kind != "ok":
                     path.fallback = _FALLBACK[outcome.kind]
         cached = state.verdict
         if cached is not None:
             path.verdict = Verdict(cached.response, request.timestamp - cached.window_end,
-                                   cached=True, judged_action=cached.judged_action)
+                                   cached=True, judged_action=cached.judged_action,
+                                   judged_agent_id=cached.judged_agent_id)
         return path
 
     # -- the background MLLM call ----------------------------------------------------------
@@ -269,7 +272,8 @@ class DecideService:
                              aeb_prompt=rule.aeb_prompt, mode=self.settings.mllm_mode,
                              deadline_ms=self.settings.mllm_deadline_ms)
         task = asyncio.create_task(self._call_mllm(state, infer, window_end,
-                                                   Action(rule.action), state.episode))
+                                                   Action(rule.action), rule.critical_agent_id,
+                                                   state.episode))
         state.inflight = task
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
@@ -277,7 +281,8 @@ class DecideService:
         return task
 
     async def _call_mllm(self, state: StreamState, infer: InferRequest, window_end: float,
-                         judged: Action, episode: int) -> MllmOutcome:
+                         judged: Action, judged_agent: str | None,
+                         episode: int) -> MllmOutcome:
         assert self._mllm is not None
         limit_s = infer.deadline_ms / 1e3 + MLLM_CLIENT_SLACK_S if infer.deadline_ms else 60.0
         try:
@@ -288,7 +293,10 @@ class DecideService:
             raise
         except (UpstreamError, TimeoutError) as exc:
             kind = exc.kind if isinstance(exc, UpstreamError) else "timeout"
-            self.mllm_breaker.record_failure()
+            if kind == "rejected":  # a 4xx: the MLLM is healthy, this input was not
+                self.mllm_breaker.record_success()
+            else:
+                self.mllm_breaker.record_failure()
             self.metrics.mllm_calls.labels(kind).inc()
             return MllmOutcome(kind, None, episode, str(exc))
         except Exception as exc:  # a bug in a client must not kill the loop's task set
@@ -299,7 +307,7 @@ class DecideService:
             self.metrics.mllm_inflight.set(max(0, len(self._tasks) - 1))
         self.mllm_breaker.record_success()
         self.metrics.mllm_calls.labels("ok").inc()
-        verdict = CachedVerdict(response, window_end, judged)
+        verdict = CachedVerdict(response, window_end, judged, judged_agent)
         if state.episode == episode:
             state.verdict = verdict
         return MllmOutcome("ok", verdict, episode)

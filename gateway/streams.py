@@ -28,6 +28,7 @@ class CachedVerdict:
     response: InferResponse
     window_end: float  # [s] stream time of the newest frame the MLLM saw
     judged_action: Action  # the rule action in the prompt it answered
+    judged_agent_id: str | None = None  # the rule's critical agent in that prompt
 
 
 @dataclass(eq=False, slots=True)

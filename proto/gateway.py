@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import binascii
 from enum import StrEnum
 
 from pydantic import Field, ValidationInfo, field_validator
@@ -11,6 +12,8 @@ from .limits import DEFAULT_LIMITS
 from .mllm import InferResponse
 from .rule import RuleDecision
 from .scene import Scene
+
+IMAGE_SIGNATURES = (b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff")  # PNG, JPEG
 
 __all__ = ["DecideRequest", "DecideResponse", "DecideTimings", "FallbackReason", "Source"]
 
@@ -40,9 +43,18 @@ class DecideRequest(StrictModel):
     @classmethod
     def _frame_ok(cls, value: str | None, info: ValidationInfo) -> str | None:
         limits = (info.context or {}).get("limits", DEFAULT_LIMITS)
-        if value is not None and len(value) > limits.max_frame_bytes:
+        if value is None:
+            return value
+        if len(value) > limits.max_frame_bytes:
             raise ValueError(f"frame has {len(value)} base64 characters, at most "
                              f"{limits.max_frame_bytes} allowed")
+        # the gateway keeps frames for later MLLM windows: refuse what the MLLM would refuse
+        try:
+            head = binascii.a2b_base64(value, strict_mode=True)[:8]
+        except binascii.Error as exc:
+            raise ValueError(f"frame is not base64: {exc}") from None
+        if not head.startswith(IMAGE_SIGNATURES):
+            raise ValueError("frame is neither a PNG nor a JPEG image")
         return value
 
 

@@ -70,6 +70,7 @@ class _Pending:
     response: proto.InferResponse
     window_end: float  # [s] newest frame it saw
     judged: proto.Action
+    judged_agent_id: str | None = None
 
 
 class DualDecider:
@@ -129,7 +130,8 @@ class DualDecider:
             resp = self._infer(frames, prompt)
             mllm_ms = (time.perf_counter() - tm) * 1e3
             self._last_call = t
-            job = _Pending(t + self.latency, resp, end, proto.Action(rule.action))
+            job = _Pending(t + self.latency, resp, end, proto.Action(rule.action),
+                           rule.critical_agent_id)
             if self.latency <= 0:
                 self._verdict, fresh_now = job, True
             else:
@@ -138,7 +140,8 @@ class DualDecider:
         verdict = None
         if v is not None:
             verdict = self._verdict_cls(v.response, t - v.window_end, cached=not fresh_now,
-                                        judged_action=None if self.mllm_only else v.judged)
+                                        judged_action=None if self.mllm_only else v.judged,
+                                        judged_agent_id=v.judged_agent_id)
         total = (time.perf_counter() - t0) * 1e3
         if self.mllm_only:
             return self._mllm_alone(rule, verdict, total, mllm_ms)

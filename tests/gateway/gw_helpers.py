@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import asyncio
+import base64
 from pathlib import Path
 
 from bench.live import free_port, live, wait_ready  # noqa: F401  (one copy, shared)
-from gateway.clients import UpstreamTimeout, UpstreamUnavailable
+from gateway.clients import UpstreamRejected, UpstreamTimeout, UpstreamUnavailable
 from proto import (
     Action,
     Answers,
@@ -19,6 +20,8 @@ from proto import (
 )
 
 REPO = Path(__file__).resolve().parents[2]
+# a frame as the gateway checks it: base64 of bytes that start like a PNG
+FRAME = base64.b64encode(b"\x89PNG\r\n\x1a\n" + b"frame").decode()
 PLAN = [{"t": 0.5 * i, "x": 5.0 * i, "y": 0.0} for i in range(1, 7)]  # 10 m/s straight ahead
 
 
@@ -31,7 +34,7 @@ def scene(ahead_m: float | None = None) -> Scene:
 
 
 def decide_body(stream: str, timestamp: float, *, ahead_m: float | None = None,
-                frame: str | None = "ZnJhbWU=", budget_ms: float | None = 50.0) -> dict:
+                frame: str | None = FRAME, budget_ms: float | None = 50.0) -> dict:
     body: dict = {"stream_id": stream, "timestamp": timestamp,
                   "scene": scene(ahead_m).model_dump(mode="json", exclude_none=True)}
     if frame is not None:
@@ -97,6 +100,8 @@ class FakeMllm:
                 raise UpstreamUnavailable("fake MLLM down")
             if self.fail == "timeout":
                 raise UpstreamTimeout("fake MLLM late")
+            if self.fail == "rejected":
+                raise UpstreamRejected("fake MLLM: 422 frames[0] undecodable")
             return infer_response(self.action, self.p)
         finally:
             self.concurrent -= 1

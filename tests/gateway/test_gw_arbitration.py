@@ -15,9 +15,10 @@ N, W, E = "normal", "early_warning", "emergency_braking"
 
 
 def verdict(action: str, p: float = 0.5, *, age: float = 0.1, cached: bool = False,
-            judged: str | None = None) -> Verdict:
+            judged: str | None = None, agent: str | None = "veh-7") -> Verdict:
     return Verdict(infer_response(action, p), age, cached=cached,
-                   judged_action=None if judged is None else Action(judged))
+                   judged_action=None if judged is None else Action(judged),
+                   judged_agent_id=agent)
 
 
 # (rule action, rule ttc, verdict action, final action, source)
@@ -99,6 +100,21 @@ def test_a_verdict_may_not_lower_a_rule_action_worse_than_the_one_it_judged() ->
     assert arbitrate(rule, verdict(N, judged=W),
                      config=ArbitrationConfig(deescalate_unseen=True)).action == N
     assert arbitrate(rule_decision(W, 2.5), verdict(E, judged=N)).action == E  # may escalate
+
+
+def test_a_verdict_about_another_agent_may_not_lower_a_new_brake() -> None:
+    """The review's case: a verdict cached for the car ahead must not cancel the brake the
+    rules raise a moment later for a pedestrian (a different critical agent)."""
+    rule = rule_decision(E, 1.6)  # critical agent veh-7
+    other = arbitrate(rule, verdict(N, cached=True, judged=E, agent="ped-1"))
+    assert (other.action, other.source) == (E, Source.RULE)
+    assert "judged ped-1" in other.reason
+    same = arbitrate(rule, verdict(N, cached=True, judged=E, agent="veh-7"))
+    assert (same.action, same.source) == (N, Source.MLLM_CACHED)
+    assert arbitrate(rule, verdict(N, judged=E, agent="ped-1"),
+                     config=ArbitrationConfig(deescalate_unseen=True)).action == N
+    # escalation needs no such match
+    assert arbitrate(rule_decision(W, 2.5), verdict(E, judged=N, agent=None)).action == E
 
 
 def test_rule_signal_mapping() -> None:

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import asyncio
+import base64
 import time
 from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import Any
 
-from gw_helpers import FakeMllm, FakeRule, rule_decision, scene
+from gw_helpers import FRAME, FakeMllm, FakeRule, rule_decision, scene
 
 from gateway.clients import LocalRuleClient
 from gateway.config import GatewaySettings
@@ -23,7 +24,7 @@ def service(*, rule: Any = None, mllm: Any = None, log: DecisionLog | None = Non
                          local_rule=LocalRuleClient(), mllm=mllm, log=log)
 
 
-def request(stream: str, t: float, *, frame: str | None = "ZnJhbWU=",
+def request(stream: str, t: float, *, frame: str | None = FRAME,
             budget_ms: float | None = 50.0, ahead_m: float | None = None) -> DecideRequest:
     return DecideRequest(stream_id=stream, timestamp=t, scene=scene(ahead_m), frame=frame,
                          budget_ms=budget_ms)
@@ -129,6 +130,19 @@ def test_dead_mllm_opens_the_breaker_and_costs_nothing() -> None:
     run(body)
 
 
+def test_an_mllm_refusing_one_input_keeps_the_breaker_closed() -> None:
+    """A 4xx is about the request, not the MLLM's health: other streams keep their MLLM."""
+    async def body() -> None:
+        mllm = FakeMllm(fail="rejected")
+        svc = service(rule=FakeRule(rule_decision("early_warning", 2.5)), mllm=mllm,
+                      breaker_failures=3)
+        outs = [await svc.decide(request(f"car-{i}", 0.0)) for i in range(6)]
+        assert len(mllm.requests) == 6  # every stream still gets its call
+        assert {o.fallback_reason for o in outs} == {FallbackReason.MLLM_ERROR}
+        await svc.aclose()
+    run(body)
+
+
 def test_mllm_error_is_reported() -> None:
     async def body() -> None:
         svc = service(rule=FakeRule(rule_decision("early_warning", 2.5)),
@@ -230,7 +244,8 @@ def test_input_digest_in_the_log_for_small_and_large_frames(tmp_path: Path) -> N
     async def body() -> None:
         log = DecisionLog(tmp_path / "d.jsonl")
         svc = service(mllm=None, log=log)
-        frames = ["c21hbGw=", "QUFB" * 40_000]  # inline, and hashed on the thread
+        large = base64.b64encode(b"\x89PNG\r\n\x1a\n" + b"A" * 120_000).decode()
+        frames = [FRAME, large]  # inline, and hashed on the thread
         for i, frame in enumerate(frames):
             await svc.decide(request("car", float(i), frame=frame))
         await svc.decide(request("car", 2.0, frame=None))

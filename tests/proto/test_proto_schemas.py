@@ -79,3 +79,18 @@ def test_mllm_and_gateway_requests_cap_frames() -> None:
         DecideRequest.model_validate({"stream_id": "s", "timestamp": 1.0, "scene": BASE,
                                       "frame": "x" * 20},
                                      context={"limits": Limits(max_frame_bytes=10)})
+
+
+def test_gateway_frames_must_be_base64_png_or_jpeg() -> None:
+    import base64
+
+    png = base64.b64encode(b"\x89PNG\r\n\x1a\n" + b"\0" * 8).decode()
+    jpeg = base64.b64encode(b"\xff\xd8\xff\xe0" + b"\0" * 8).decode()
+    for frame in (png, jpeg):
+        DecideRequest.model_validate({"stream_id": "s", "timestamp": 0.0, "scene": BASE,
+                                      "frame": frame})
+    for frame in ("not-base64!!", base64.b64encode(b"GIF89a....").decode()):
+        with pytest.raises(ValidationError) as info:
+            DecideRequest.model_validate({"stream_id": "s", "timestamp": 0.0, "scene": BASE,
+                                          "frame": frame})
+        assert info.value.errors()[0]["loc"] == ("frame",)
