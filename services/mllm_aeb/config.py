@@ -70,8 +70,9 @@ class MLLMSettings(BaseSettings):
     max_frames: int = Field(16, ge=1, le=32, description="frames per window (MM-AU uses 10)")
     max_frame_bytes: int = Field(2_000_000, ge=1, description="[bytes] base64 size of one frame")
     max_frame_pixels: int = Field(
-        4096 * 4096, ge=1,
-        description="[pixels] width x height cap of a decoded frame (decompression bombs)")
+        2560 * 1600, ge=1,
+        description="[pixels] width x height cap of a decoded frame: decompression bombs, and "
+        "decode time (Bench2Drive's front camera is 1600 x 900)")
 
     @property
     def limits(self) -> Limits:

@@ -13,6 +13,7 @@ import binascii
 import io
 import json
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -127,15 +128,24 @@ def decode_frame(index: int, data: str, prep: Preprocessing, *, max_pixels: int)
     return np.ascontiguousarray(pixels.transpose(2, 0, 1))  # (3, H, W)
 
 
+class DecodeStopped(Exception):  # noqa: N818  (a signal, not a failure of the input)
+    """`expired()` turned true between two frames: the request's deadline has passed."""
+
+
 def decode_frames(frames: list[str], prep: Preprocessing, *, max_frames: int,
-                  max_pixels: int) -> np.ndarray:
-    """The request's window -> (F, 3, H, W) float32. Raises `FrameError` for the first bad one."""
+                  max_pixels: int, expired: Callable[[], bool] | None = None) -> np.ndarray:
+    """The request's window -> (F, 3, H, W) float32. Raises `FrameError` for the first bad one,
+    and `DecodeStopped` as soon as `expired()` says the deadline has passed."""
     if not frames:
         raise FrameError(0, "at least one frame is required")
     if len(frames) > max_frames:
         raise FrameError(max_frames, f"at most {max_frames} frames allowed, got {len(frames)}")
-    return np.stack([decode_frame(i, f, prep, max_pixels=max_pixels)
-                     for i, f in enumerate(frames)])
+    decoded = []
+    for i, frame in enumerate(frames):
+        if expired is not None and expired():
+            raise DecodeStopped(f"deadline passed after decoding {i} of {len(frames)} frames")
+        decoded.append(decode_frame(i, frame, prep, max_pixels=max_pixels))
+    return np.stack(decoded)
 
 
 def encode_frame(image: Image.Image, fmt: str = "PNG") -> str:

@@ -16,7 +16,7 @@ from proto import Answers, InferRequest, InferResponse, InferTimings
 from .config import MLLMSettings
 from .engine import Engine
 from .errors import DeadlineExceeded, frame_validation_error
-from .frames import FrameError, Preprocessing, decode_frames
+from .frames import DecodeStopped, FrameError, Preprocessing, decode_frames
 from .jobs import Job, Result
 
 __all__ = ["BatchRunner", "MLLMService"]
@@ -49,14 +49,22 @@ class MLLMService:
         arrival = clock() if received_at is None else received_at
         budget_ms = request.deadline_ms or self.settings.default_deadline_ms
         deadline = None if budget_ms is None else arrival + budget_ms / 1000.0
+        def expired() -> bool:
+            return deadline is not None and clock() >= deadline
+
         try:
             pixels = await asyncio.to_thread(
                 decode_frames, list(request.frames), self.runner.preprocessing,
-                max_frames=self.settings.max_frames, max_pixels=self.settings.max_frame_pixels)
+                max_frames=self.settings.max_frames, max_pixels=self.settings.max_frame_pixels,
+                expired=expired)
         except FrameError as exc:
             self.engine.metrics.outcome(mode, "invalid")
             raise frame_validation_error(exc) from None
-        if deadline is not None and clock() >= deadline:
+        except DecodeStopped:
+            self.engine.metrics.outcome(mode, "deadline")
+            raise DeadlineExceeded("deadline passed while decoding frames, before any compute"
+                                   ) from None
+        if expired():
             self.engine.metrics.outcome(mode, "deadline")
             raise DeadlineExceeded("deadline passed while decoding frames, before any compute")
         ticket = self.engine.submit(Job(pixels, request.aeb_prompt, request.mode),

@@ -5,6 +5,7 @@ import pytest
 from PIL import Image
 
 from services.mllm_aeb.frames import (
+    DecodeStopped,
     FrameError,
     Preprocessing,
     decode_frame,
@@ -55,3 +56,17 @@ def test_preprocessing_reads_the_hub_keys():
                                     "image_grid_pinpoints": [[384, 384]]})
     assert (prep.height, prep.width, prep.resample) == (384, 384, 3)
     assert Preprocessing.from_dict({"size": {"shortest_edge": 64}}).width == 64
+
+
+def test_decoding_stops_between_frames_once_the_deadline_has_passed():
+    frame = encode_frame(Image.new("RGB", (4, 4)))
+    calls = []
+
+    def expired():
+        calls.append(1)
+        return len(calls) > 2  # the deadline passes after two frames
+
+    with pytest.raises(DecodeStopped, match="after decoding 2 of 5"):
+        decode_frames([frame] * 5, PREP, max_frames=8, max_pixels=100, expired=expired)
+    assert decode_frames([frame] * 5, PREP, max_frames=8, max_pixels=100,
+                         expired=lambda: False).shape[0] == 5
