@@ -12,6 +12,7 @@ down in its `finally`; tests inject their own clients through `create_app`'s sea
 
 from __future__ import annotations
 
+import gc
 import time
 import uuid
 from collections.abc import AsyncIterator, Callable
@@ -79,6 +80,7 @@ def create_app(settings: GatewaySettings | None = None, *, rule: RuleClient | No
         service = build_service(settings, rule=rule, local_rule=local_rule, mllm=mllm,
                                 metrics=metrics, clock=clock)
         await service.warm_up(WARM_UP_SCENE)
+        gc.freeze()  # start-up objects live as long as the process: keep them out of collections
         holder["service"] = service
         try:
             yield
