@@ -1,7 +1,7 @@
-"""Test doubles of the gateway's upstreams, for its tests and its benchmark.
+"""A test double of the gateway's MLLM upstream, for its tests and its benchmark (the rule
+service itself serves as the real upstream).
 
     python -m gateway.fakes mllm --port 9102 --behaviour slow --delay-s 1.0
-    python -m gateway.fakes rule --port 9101        # the rule library behind /v1/assess
 
 The fake MLLM answers `POST /v1/infer` by its behaviour: `healthy` (after `delay_s`),
 `slow` (the same, meant with a delay past the budget), `hang` (never answers: the fault
@@ -20,10 +20,10 @@ from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CollectorRegistry
 
-from proto import Action, Answers, InferRequest, InferResponse, InferTimings, Limits, Scene
+from proto import Action, Answers, InferRequest, InferResponse, InferTimings, Limits
 from services.common import install_common, parse_body
 
-__all__ = ["fake_mllm_app", "rule_standin_app"]
+__all__ = ["fake_mllm_app"]
 
 BEHAVIOURS = ("healthy", "slow", "hang", "error", "unavailable")
 
@@ -76,26 +76,11 @@ def fake_mllm_app(*, behaviour: str = "healthy", delay_s: float = 0.0,
     return app
 
 
-def rule_standin_app() -> FastAPI:
-    """`POST /v1/assess` on the rule library, for where the rule service is not wanted."""
-    from services.rule_aeb import assess
-
-    app = FastAPI(title="rule stand-in")
-    install_common(app, registry=CollectorRegistry(), ready=lambda: True)
-
-    @app.post("/v1/assess")
-    async def assess_route(request: Request) -> Response:
-        scene = await parse_body(request, Scene, Limits(), 4_000_000)
-        return Response(assess(scene).model_dump_json(), media_type="application/json")
-
-    return app
-
-
 def main(argv: list[str] | None = None) -> int:
     import uvicorn
 
     parser = argparse.ArgumentParser(prog="python -m gateway.fakes", description=__doc__)
-    parser.add_argument("kind", choices=("mllm", "rule"))
+    parser.add_argument("kind", choices=("mllm",))
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=int, required=True)
     parser.add_argument("--behaviour", choices=BEHAVIOURS, default="healthy")
@@ -103,11 +88,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--action", choices=[a.value for a in Action], default="normal")
     parser.add_argument("--brake-probability", type=float, default=0.1)
     args = parser.parse_args(argv)
-    if args.kind == "mllm":
-        app = fake_mllm_app(behaviour=args.behaviour, delay_s=args.delay_s, action=args.action,
-                            brake_probability=args.brake_probability)
-    else:
-        app = rule_standin_app()
+    app = fake_mllm_app(behaviour=args.behaviour, delay_s=args.delay_s, action=args.action,
+                        brake_probability=args.brake_probability)
     uvicorn.run(app, host=args.host, port=args.port, log_level="warning", access_log=False,
                 timeout_graceful_shutdown=1)
     return 0

@@ -111,10 +111,8 @@ class FakeMllm:
 
 
 def rule_server_args(port: int) -> list[str]:
-    """The real rule service when it is installed, else the stand-in on the same library."""
-    if (REPO / "services" / "rule_aeb" / "cli.py").exists():
-        return ["cli.main", "serve", "rule", "--host", "127.0.0.1", "--port", str(port)]
-    return ["gateway.fakes", "rule", "--port", str(port)]
+    """The real rule service."""
+    return ["cli.main", "serve", "rule", "--host", "127.0.0.1", "--port", str(port)]
 
 
 def fake_mllm_args(port: int, behaviour: str = "healthy", *, delay_s: float = 0.0,

@@ -30,6 +30,13 @@ def alive(pid: int) -> bool:
     return stat.rsplit(")", 1)[1].split()[0] != "Z"
 
 
+def assert_children_stop(kids: list[int], timeout_s: float = 5.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while any(alive(k) for k in kids) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not any(alive(k) for k in kids)
+
+
 def run_up(tmp_path: Path, *extra: str, stop: signal.Signals, timeout_s: float) -> None:
     ports = {"gateway": free_port(), "rule": free_port(), "mllm": free_port()}
     proc = subprocess.Popen(
@@ -54,10 +61,7 @@ def run_up(tmp_path: Path, *extra: str, stop: signal.Signals, timeout_s: float) 
         assert len(kids) == (2 if "--no-mllm" in extra else 3)
         proc.send_signal(stop)
         assert proc.wait(timeout=20) == 0
-        deadline = time.monotonic() + 5
-        while any(alive(k) for k in kids) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert not any(alive(k) for k in kids)
+        assert_children_stop(kids)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -70,8 +74,7 @@ def test_up_rule_path_only_stops_on_ctrl_c(tmp_path: Path) -> None:
     run_up(tmp_path, "--no-mllm", stop=signal.SIGINT, timeout_s=40)
 
 
-@pytest.mark.skipif(importlib.util.find_spec("torch") is None
-                    or not (REPO / "services" / "mllm_aeb" / "app.py").exists(),
+@pytest.mark.skipif(importlib.util.find_spec("torch") is None,
                     reason="the MLLM service needs torch")
 def test_up_all_three_stops_on_sigterm(tmp_path: Path) -> None:
     run_up(tmp_path, stop=signal.SIGTERM, timeout_s=120)
@@ -89,10 +92,7 @@ def test_up_stops_the_rest_when_a_child_dies(tmp_path: Path) -> None:
         kids = children_of(proc.pid)
         os.kill(kids[0], signal.SIGKILL)  # the rule service
         assert proc.wait(timeout=20) == 1
-        deadline = time.monotonic() + 5
-        while any(alive(k) for k in kids) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert not any(alive(k) for k in kids)
+        assert_children_stop(kids)
     finally:
         if proc.poll() is None:
             proc.kill()
