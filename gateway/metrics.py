@@ -1,6 +1,13 @@
-"""The gateway's Prometheus metrics, on a registry of its own (one per app)."""
+"""The gateway's Prometheus metrics, on a registry of its own (one per app).
+
+The labelled children the request path counts on are looked up once and kept
+(`decision`, `fallback`, `rule_call`): `Counter.labels()` costs a lock and a few checks per
+call, several per request.
+"""
 
 from __future__ import annotations
+
+from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
@@ -47,3 +54,24 @@ class GatewayMetrics:
         for reason in ("mllm_timeout", "mllm_error", "mllm_unavailable",
                        "rule_service_unavailable"):
             self.fallbacks.labels(reason)
+        self._children: dict[tuple[Any, ...], Any] = {}
+
+    def decision(self, action: str, source: str) -> Any:
+        """The `decisions` child for (action, source), kept after its first use."""
+        return self._child(self.decisions, action, source)
+
+    def fallback(self, reason: str) -> Any:
+        return self._child(self.fallbacks, reason)
+
+    def rule_call(self, outcome: str) -> Any:
+        return self._child(self.rule_calls, outcome)
+
+    def mllm_call(self, outcome: str) -> Any:
+        return self._child(self.mllm_calls, outcome)
+
+    def _child(self, metric: Counter, *labels: str) -> Any:
+        key = (id(metric), *labels)
+        child = self._children.get(key)
+        if child is None:
+            child = self._children[key] = metric.labels(*labels)
+        return child

@@ -120,6 +120,12 @@ class DecideService:
                                            reset_s=settings.breaker_reset_s, clock=clock)
         self._tasks: set[asyncio.Task[MllmOutcome]] = set()  # <= mllm_max_inflight
         self._hasher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="input-digest")
+        # gauges read at scrape time: nothing to set per request
+        m = self.metrics
+        m.breaker.labels("rule").set_function(lambda: int(self.rule_breaker.state))
+        m.breaker.labels("mllm").set_function(lambda: int(self.mllm_breaker.state))
+        m.streams.set_function(lambda: len(self.streams))
+        m.mllm_inflight.set_function(lambda: sum(not t.done() for t in self._tasks))
 
     # -- the request path ------------------------------------------------------------------
 
@@ -193,9 +199,9 @@ class DecideService:
                     self.rule_breaker.record_failure()
             else:
                 self.rule_breaker.record_success()
-                self.metrics.rule_calls.labels("ok").inc()
+                self.metrics.rule_call("ok").inc()
                 return decision, (self._clock() - t) * 1e3, None
-        self.metrics.rule_calls.labels(outcome).inc()
+        self.metrics.rule_call(outcome).inc()
         decision = self._local.assess_now(scene)
         return decision, (self._clock() - t) * 1e3, FallbackReason.RULE_SERVICE_UNAVAILABLE
 
@@ -225,18 +231,18 @@ class DecideService:
             path.call = "no_frame"
         elif not self.mllm_breaker.allow():
             path.call, path.fallback = "breaker_open", FallbackReason.MLLM_UNAVAILABLE
-            self.metrics.mllm_calls.labels("breaker_open").inc()
+            self.metrics.mllm_call("breaker_open").inc()
         elif len(self._tasks) >= self.settings.mllm_max_inflight:
             self.mllm_breaker.release()
             path.call, path.fallback = "saturated", FallbackReason.MLLM_UNAVAILABLE
-            self.metrics.mllm_calls.labels("saturated").inc()
+            self.metrics.mllm_call("saturated").inc()
         else:
             try:
                 task, path.call = self._launch(state, request, rule, *window), "sent"
             except ValidationError:  # e.g. a prompt over the MLLM's caps: our fault, no call
                 self.mllm_breaker.release()
                 path.call, path.fallback = "invalid_request", FallbackReason.MLLM_ERROR
-                self.metrics.mllm_calls.labels("error").inc()
+                self.metrics.mllm_call("error").inc()
 
         if task is not None:
             t = self._clock()
@@ -277,7 +283,6 @@ class DecideService:
         state.inflight = task
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
-        self.metrics.mllm_inflight.set(len(self._tasks))
         return task
 
     async def _call_mllm(self, state: StreamState, infer: InferRequest, window_end: float,
@@ -297,16 +302,14 @@ class DecideService:
                 self.mllm_breaker.record_success()
             else:
                 self.mllm_breaker.record_failure()
-            self.metrics.mllm_calls.labels(kind).inc()
+            self.metrics.mllm_call(kind).inc()
             return MllmOutcome(kind, None, episode, str(exc))
         except Exception as exc:  # a bug in a client must not kill the loop's task set
             self.mllm_breaker.record_failure()
-            self.metrics.mllm_calls.labels("error").inc()
+            self.metrics.mllm_call("error").inc()
             return MllmOutcome("error", None, episode, f"{type(exc).__name__}: {exc}")
-        finally:
-            self.metrics.mllm_inflight.set(max(0, len(self._tasks) - 1))
         self.mllm_breaker.record_success()
-        self.metrics.mllm_calls.labels("ok").inc()
+        self.metrics.mllm_call("ok").inc()
         verdict = CachedVerdict(response, window_end, judged, judged_agent)
         if state.episode == episode:
             state.verdict = verdict
@@ -346,14 +349,11 @@ class DecideService:
         m = self.metrics
         elapsed = self._clock() - t0
         m.latency.observe(elapsed)
-        m.decisions.labels(response.action.value, response.source.value).inc()
+        m.decision(response.action, response.source).inc()
         if response.fallback_reason is not None:
-            m.fallbacks.labels(response.fallback_reason.value).inc()
+            m.fallback(response.fallback_reason).inc()
         if elapsed * 1e3 > budget_ms:
             m.over_budget.inc()
-        m.breaker.labels("rule").set(int(self.rule_breaker.state))
-        m.breaker.labels("mllm").set(int(self.mllm_breaker.state))
-        m.streams.set(len(self.streams))
 
     # -- lifecycle ---------------------------------------------------------------------------
 

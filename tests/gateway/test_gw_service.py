@@ -130,6 +130,35 @@ def test_dead_mllm_opens_the_breaker_and_costs_nothing() -> None:
     run(body)
 
 
+def sample(svc: DecideService, name: str, **labels: str) -> float | None:
+    return svc.metrics.registry.get_sample_value(name, labels)
+
+
+def test_metrics_count_and_gauges_read_the_live_state() -> None:
+    """Counters by label, and gauges (breakers, streams, calls in flight) read when scraped."""
+    async def body() -> None:
+        mllm = FakeMllm("normal", delay_s=0.2)
+        svc = service(rule=FakeRule(rule_decision("early_warning", 2.5)), mllm=mllm,
+                      budget_ms=10, breaker_failures=1)
+        for i in range(3):
+            await svc.decide(request(f"car-{i}", 0.0))
+        assert sample(svc, "dual_aeb_gateway_streams") == 3
+        assert sample(svc, "dual_aeb_gateway_mllm_inflight") == 3
+        assert sample(svc, "dual_aeb_gateway_decisions_total", action="early_warning",
+                      source="rule") == 3
+        assert sample(svc, "dual_aeb_gateway_fallbacks_total", reason="mllm_timeout") == 3
+        assert sample(svc, "dual_aeb_gateway_rule_calls_total", outcome="ok") == 3
+        await asyncio.sleep(0.3)
+        assert sample(svc, "dual_aeb_gateway_mllm_inflight") == 0
+        assert sample(svc, "dual_aeb_gateway_mllm_calls_total", outcome="ok") == 3
+        assert sample(svc, "dual_aeb_gateway_breaker_state", upstream="mllm") == 0
+        svc.mllm_breaker.record_failure()  # no request since: the gauge still reads it
+        assert sample(svc, "dual_aeb_gateway_breaker_state", upstream="mllm") == 2
+        assert sample(svc, "dual_aeb_gateway_breaker_state", upstream="rule") == 0
+        await svc.aclose()
+    run(body)
+
+
 def test_an_mllm_refusing_one_input_keeps_the_breaker_closed() -> None:
     """A 4xx is about the request, not the MLLM's health: other streams keep their MLLM."""
     async def body() -> None:
