@@ -20,6 +20,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
 from fastapi.responses import Response
+from starlette.types import ASGIApp
 
 from proto import DecideRequest, DecideResponse, Limits, Scene
 from services.common import ServiceError, install_common, parse_body
@@ -46,6 +47,18 @@ WARM_UP_SCENE = Scene.model_validate({
                 "length": 4.5, "width": 1.8}],
     "plan": [{"t": 0.5 * i, "x": 5.0 * i, "y": 0.0} for i in range(1, 7)],
 })
+
+
+class _GatewayApp(FastAPI):
+    """FastAPI with `DecideFastPath` in front of Starlette's own middleware, so that a
+    well-formed /v1/decide request skips that layer too (an exception there still becomes
+    a 500: uvicorn answers it)."""
+
+    fast_path: Callable[[ASGIApp], ASGIApp] | None = None
+
+    def build_middleware_stack(self) -> ASGIApp:
+        stack = super().build_middleware_stack()
+        return stack if self.fast_path is None else self.fast_path(stack)
 
 
 def build_service(settings: GatewaySettings, *, rule: RuleClient | None = None,
@@ -88,12 +101,13 @@ def create_app(settings: GatewaySettings | None = None, *, rule: RuleClient | No
             holder.pop("service", None)
             await service.aclose()
 
-    app = FastAPI(title="Dual-AEB gateway", version="0.1.0", lifespan=lifespan)
+    app = _GatewayApp(title="Dual-AEB gateway", version="0.1.0", lifespan=lifespan)
     install_common(app, registry=metrics.registry, ready=lambda: "service" in holder)
     # well-formed /v1/decide requests skip FastAPI's per-request layers; the route below
     # answers everything else (413, 422, 503) and documents the endpoint
-    app.add_middleware(DecideFastPath, holder=holder, limits=limits,
-                       max_body_bytes=settings.max_body_bytes, clock=clock)
+    app.fast_path = lambda stack: DecideFastPath(stack, holder=holder, limits=limits,
+                                                 max_body_bytes=settings.max_body_bytes,
+                                                 clock=clock)
 
     _document_request_body(app, DecideRequest)
 

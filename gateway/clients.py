@@ -65,6 +65,11 @@ class UpstreamRejected(UpstreamFailed):
 
 
 class RuleClient(Protocol):
+    """The rule decision's source. A client whose `assess` returns or raises within
+    `timeout_s` on its own may say so with `overlaps = True`, and then also takes `on_sent`
+    (called once its request is on its way): the decide path then sets no timer of its own
+    and does its independent work while the service computes."""
+
     async def assess(self, scene: Scene, *, scene_json: bytes | None = None,
                      timeout_s: float) -> RuleDecision:
         """The rule decision for `scene` (`scene_json`: its JSON, if already serialised)."""
@@ -137,15 +142,18 @@ class HttpRuleClient:
 class FastRuleClient:
     """`POST {base_url}/v1/assess` on `gateway.http11` (about 1 ms cheaper than httpx)."""
 
+    overlaps = True  # answers or raises within timeout_s, and takes on_sent
+
     def __init__(self, base_url: str, *, max_connections: int = 32) -> None:
         self._pool = Http11Pool(base_url, max_connections=max_connections)
 
     async def assess(self, scene: Scene, *, scene_json: bytes | None = None,
-                     timeout_s: float) -> RuleDecision:
+                     timeout_s: float,
+                     on_sent: Callable[[], object] | None = None) -> RuleDecision:
         body = scene_json if scene_json is not None else scene.model_dump_json().encode()
         try:
             async with asyncio.timeout(timeout_s):
-                status, content = await self._pool.post("/v1/assess", body)
+                status, content = await self._pool.post("/v1/assess", body, on_sent=on_sent)
         except TimeoutError as exc:
             raise UpstreamTimeout("rule service: no answer in time") from exc
         except (OSError, asyncio.IncompleteReadError) as exc:

@@ -64,13 +64,17 @@ class DecideFastPath:
             await self.app(scope, _replay(body, more, receive), send)
             return
         request_id = _header(scope, b"x-request-id")[:128] or uuid.uuid4().hex
-        answer = (await service.decide(request, request_id=request_id,
-                                       received_at=received_at)).model_dump_json().encode()
-        await send({"type": "http.response.start", "status": 200, "headers": [
-            (b"content-type", b"application/json"),
-            (b"content-length", str(len(answer)).encode()),
-            (b"x-request-id", request_id.encode("latin-1", "replace"))]})
-        await send({"type": "http.response.body", "body": answer})
+        response, count = await service.decide_deferred(request, request_id=request_id,
+                                                        received_at=received_at)
+        try:  # (logged already; the metrics can wait until the answer has left)
+            answer = response.model_dump_json().encode()
+            await send({"type": "http.response.start", "status": 200, "headers": [
+                (b"content-type", b"application/json"),
+                (b"content-length", str(len(answer)).encode()),
+                (b"x-request-id", request_id.encode("latin-1", "replace"))]})
+            await send({"type": "http.response.body", "body": answer})
+        finally:
+            count()
 
 
 def _header(scope: Scope, name: bytes) -> str:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 from collections import deque
+from collections.abc import Callable
 from urllib.parse import urlsplit
 
 __all__ = ["Http11Pool", "HttpProtocolError"]
@@ -56,9 +57,12 @@ class Http11Pool:
         self._slots = asyncio.Semaphore(max_connections)
         self._max = max_connections
 
-    async def post(self, path: str, body: bytes,
-                   content_type: bytes = b"application/json") -> tuple[int, bytes]:
-        """(status, body) of `POST path`; raises OSError / IncompleteReadError on I/O."""
+    async def post(self, path: str, body: bytes, content_type: bytes = b"application/json", *,
+                   on_sent: Callable[[], object] | None = None) -> tuple[int, bytes]:
+        """(status, body) of `POST path`; raises OSError / IncompleteReadError on I/O.
+
+        `on_sent` is called once, right after the request is written and before its answer is
+        awaited: the caller's own work then overlaps the server's."""
         head = b"".join((b"POST ", (self._prefix + path).encode(), b" HTTP/1.1\r\nhost: ",
                          self._host_header, b"\r\ncontent-type: ", content_type,
                          b"\r\ncontent-length: ", str(len(body)).encode(), b"\r\n\r\n"))
@@ -69,16 +73,20 @@ class Http11Pool:
                     conn.close()
                     continue
                 try:
-                    return await self._exchange(conn, head, body)
+                    return await self._exchange(conn, head, body, on_sent)
                 except (ConnectionError, asyncio.IncompleteReadError):
-                    pass  # the server closed it while idle: once more on a new connection
+                    on_sent = None  # the server closed it while idle: once more, on a new
+                    # connection (the first attempt has called on_sent)
             reader, writer = await asyncio.open_connection(self._host, self._port)
-            return await self._exchange(_Conn(reader, writer), head, body)
+            return await self._exchange(_Conn(reader, writer), head, body, on_sent)
 
-    async def _exchange(self, conn: _Conn, head: bytes, body: bytes) -> tuple[int, bytes]:
+    async def _exchange(self, conn: _Conn, head: bytes, body: bytes,
+                        on_sent: Callable[[], object] | None) -> tuple[int, bytes]:
         done = False
         try:
             conn.writer.write(head + body)
+            if on_sent is not None:
+                on_sent()
             await conn.writer.drain()
             status, keep_alive, payload = await self._read_response(conn.reader)
             done = keep_alive

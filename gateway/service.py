@@ -25,6 +25,7 @@ One request, against its deadline `received_at + budget_ms - margin_ms`:
 from __future__ import annotations
 
 import asyncio
+import functools
 import hashlib
 import logging
 import time
@@ -105,6 +106,7 @@ class DecideService:
         self.settings = settings
         self.metrics = metrics or GatewayMetrics()
         self._rule = rule
+        self._rule_overlaps = getattr(rule, "overlaps", False) is True
         self._local = local_rule
         self._mllm = mllm
         self._log = log
@@ -132,20 +134,34 @@ class DecideService:
     async def decide(self, request: DecideRequest, *, request_id: str | None = None,
                      received_at: float | None = None) -> DecideResponse:
         """The decision for one request, within its budget (see the module docstring)."""
+        response, count = await self.decide_deferred(request, request_id=request_id,
+                                                     received_at=received_at)
+        count()
+        return response
+
+    async def decide_deferred(self, request: DecideRequest, *, request_id: str | None = None,
+                              received_at: float | None = None
+                              ) -> tuple[DecideResponse, Callable[[], None]]:
+        """`decide`, with its metrics left to the callable returned: the HTTP path counts
+        once the answer has left. The decision is logged before this returns."""
         t0 = self._clock() if received_at is None else received_at
         s = self.settings
         budget_ms = request.budget_ms if request.budget_ms is not None else s.budget_ms
         deadline = t0 + (budget_ms - s.margin_ms) / 1e3
         scene_json = request.scene.model_dump_json().encode()
         digest: Future[str] | str | None = None
-        if self._log is not None:  # a large frame is hashed (GIL released) while we wait
-            if request.frame is not None and len(request.frame) > INLINE_DIGEST_BYTES:
-                digest = self._hasher.submit(input_digest, scene_json, request.frame)
-            else:
+        if self._log is not None and request.frame is not None \
+                and len(request.frame) > INLINE_DIGEST_BYTES:
+            digest = self._hasher.submit(input_digest, scene_json, request.frame)  # GIL freed
+
+        def hash_input() -> None:  # while the rule service computes, if its client lets us
+            nonlocal digest
+            if digest is None and self._log is not None:
                 digest = input_digest(scene_json, request.frame)
 
         rule, rule_ms, rule_fallback = await self._rule_decision(request.scene, scene_json,
-                                                                 deadline)
+                                                                 deadline, hash_input)
+        hash_input()  # (if the rule call did not)
         state = self.streams.get(request.stream_id)
         state.observe(request.timestamp, request.frame)
         path = await self._mllm_path(state, request, rule, deadline)
@@ -174,11 +190,11 @@ class DecideService:
             except OSError as exc:  # a full disk must not withhold a braking decision
                 self.metrics.log_errors.inc()
                 logger.error("decision log write failed (%s): %s", exc, record)
-        self._count(response, budget_ms, t0)
-        return response
+        return response, functools.partial(self._count, response, budget_ms, t0)
 
-    async def _rule_decision(self, scene: Scene, scene_json: bytes,
-                             deadline: float) -> tuple[RuleDecision, float, FallbackReason | None]:
+    async def _rule_decision(self, scene: Scene, scene_json: bytes, deadline: float,
+                             on_sent: Callable[[], None]
+                             ) -> tuple[RuleDecision, float, FallbackReason | None]:
         s = self.settings
         t = self._clock()
         timeout = min(s.rule_timeout_ms, (deadline - t) * 1e3 - s.local_rule_reserve_ms) / 1e3
@@ -188,9 +204,13 @@ class DecideService:
             outcome = "breaker_open"
         else:
             try:
-                async with asyncio.timeout(timeout):
-                    decision = await self._rule.assess(scene, scene_json=scene_json,
-                                                       timeout_s=timeout)
+                if self._rule_overlaps:  # it keeps its own timeout: no second timer
+                    decision = await self._rule.assess(  # type: ignore[call-arg]
+                        scene, scene_json=scene_json, timeout_s=timeout, on_sent=on_sent)
+                else:
+                    async with asyncio.timeout(timeout):
+                        decision = await self._rule.assess(scene, scene_json=scene_json,
+                                                           timeout_s=timeout)
             except (UpstreamError, TimeoutError) as exc:
                 outcome = exc.kind if isinstance(exc, UpstreamError) else "timeout"
                 if outcome == "timeout" and timeout < s.rule_timeout_ms / 1e3:

@@ -63,6 +63,39 @@ def test_keep_alive_reuses_one_connection() -> None:
     asyncio.run(body())
 
 
+def test_on_sent_runs_once_while_the_answer_is_awaited() -> None:
+    """The caller's work between writing the request and reading the answer: a server that
+    answers only once on_sent has run would hang the post if on_sent came after the read."""
+    async def body() -> None:
+        sent = asyncio.Event()
+        calls: list[int] = []
+
+        async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+            while True:
+                try:
+                    head = await reader.readuntil(b"\r\n\r\n")
+                except (asyncio.IncompleteReadError, ConnectionError):
+                    break
+                length = int(head.lower().split(b"content-length: ")[1].split(b"\r\n")[0])
+                await reader.readexactly(length)
+                await sent.wait()
+                sent.clear()
+                writer.write(OK)
+                await writer.drain()
+            writer.close()
+
+        server = await asyncio.start_server(handle, "127.0.0.1", 0)
+        pool = Http11Pool(url(server))
+        for i in range(3):
+            answer = await asyncio.wait_for(
+                pool.post("/v1/assess", b"{}", on_sent=lambda i=i: (calls.append(i),
+                                                                    sent.set())), 5.0)
+            assert answer == (200, b'{"a":1}')
+        assert calls == [0, 1, 2]
+        await stop(pool, server)
+    asyncio.run(body())
+
+
 def test_chunked_and_connection_close() -> None:
     chunked = (b"HTTP/1.1 503 Service Unavailable\r\ntransfer-encoding: chunked\r\n"
                b"connection: close\r\n\r\n4\r\nbusy\r\n3\r\n!!!\r\n0\r\n\r\n")

@@ -9,6 +9,7 @@ from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import Any
 
+import pytest
 from gw_helpers import FRAME, FakeMllm, FakeRule, rule_decision, scene
 
 from gateway.clients import LocalRuleClient
@@ -269,10 +270,32 @@ def test_an_infer_request_the_mllm_would_refuse_is_not_sent() -> None:
     run(body)
 
 
-def test_input_digest_in_the_log_for_small_and_large_frames(tmp_path: Path) -> None:
+class OverlappingRule(FakeRule):
+    """A RuleClient that keeps its own timeout and calls on_sent, as FastRuleClient does."""
+
+    overlaps = True
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.sent = 0
+
+    async def assess(self, scene: Any, *, scene_json: bytes | None = None, timeout_s: float,
+                     on_sent: Callable[[], object] | None = None) -> Any:
+        assert on_sent is not None
+        on_sent()
+        self.sent += 1
+        return await super().assess(scene, scene_json=scene_json, timeout_s=timeout_s)
+
+
+@pytest.mark.parametrize("overlapping", [False, True])
+def test_input_digest_in_the_log_for_small_and_large_frames(tmp_path: Path,
+                                                            overlapping: bool) -> None:
+    """The same digest whether it is taken inline, on the thread, or while the rule service
+    computes (a client that overlaps)."""
     async def body() -> None:
         log = DecisionLog(tmp_path / "d.jsonl")
-        svc = service(mllm=None, log=log)
+        rule = OverlappingRule() if overlapping else FakeRule()
+        svc = service(rule=rule, mllm=None, log=log)
         large = base64.b64encode(b"\x89PNG\r\n\x1a\n" + b"A" * 120_000).decode()
         frames = [FRAME, large]  # inline, and hashed on the thread
         for i, frame in enumerate(frames):
@@ -284,6 +307,7 @@ def test_input_digest_in_the_log_for_small_and_large_frames(tmp_path: Path) -> N
         assert [r["input_sha256"] for r in records] == [
             input_digest(scene_json, f) for f in (*frames, None)]
         assert len({r["input_sha256"] for r in records}) == 3
+        assert getattr(rule, "sent", 3) == 3
     run(body)
 
 
