@@ -1,6 +1,6 @@
 """What the gateway adds over a direct rule call, with the MLLM healthy, slow and dead.
 
-    python bench/gateway_latency.py [--requests 1000] [--budget-ms 50] [--out result.json]
+    python -m bench.gateway_latency [--requests 1000] [--rounds 5] [--budget-ms 50] [--out r.json]
 
 Starts the rule service (`dual-aeb serve rule`), fake MLLMs (`gateway.fakes`: healthy
 answering in `--healthy-ms`, slow answering in `--slow-ms`, beyond the budget) and one
@@ -10,6 +10,13 @@ from one keep-alive client, alternating a direct `POST /v1/assess` with the same
 timestamps follow the real clock, so the MLLM is asked every `mllm_interval_s` (2.5 s) while
 the rules say normal (scene `clear`), and on every request while they brake (scene
 `hazard`, a stopped car 15 m ahead at 10 m/s), one call in flight at a time.
+
+Why rounds: on a small shared machine the cost of a hop swings with whatever else runs
+(up to 2x between runs), and a case measured in one block would carry the load of its
+moment. So each case's requests are split into `--rounds` rounds, the cases take turns
+round by round in a new random order each time (a new stream each), and "added p50" is
+the median over the rounds of (gateway p50 - rule p50) within the round, with its range.
+The other columns pool all rounds. The machine and its load average are printed with it.
 
 Latencies are measured from send to answer by the client (closed loop: one request at a
 time, so there is no queueing and no coordinated omission to correct for).
@@ -26,6 +33,7 @@ import platform
 import random
 import signal
 import socket
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -44,10 +52,21 @@ SCENES = {
 }
 
 
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
+def free_ports(n: int) -> list[int]:
+    """`n` distinct free ports: each bound until all are chosen. (One at a time, a port just
+    chosen is free again until its process binds it, and could be handed out twice: then the
+    second process fails to start and its URL reaches the first, e.g. the slow fake MLLM's
+    URL the healthy one.)"""
+    socks = []
+    try:
+        for _ in range(n):
+            sock = socket.socket()
+            socks.append(sock)
+            sock.bind(("127.0.0.1", 0))
+        return [sock.getsockname()[1] for sock in socks]
+    finally:
+        for sock in socks:
+            sock.close()
 
 
 def start(args: list[str]) -> subprocess.Popen:
@@ -71,8 +90,9 @@ def pct(values: list[float], q: float) -> float:
     return ordered[min(len(ordered) - 1, int(q * len(ordered)))]
 
 
-def run_case(client: httpx.Client, rule: str, gateway: str, scene_name: str, n: int,
-             budget_ms: float, frame: str) -> dict:
+def run_round(client: httpx.Client, rule: str, gateway: str, scene_name: str, n: int,
+              budget_ms: float, frame: str) -> dict:
+    """One round of one case: `n` pairs (direct, through the gateway) after 20 warm-up pairs."""
     scene = json.dumps(SCENES[scene_name]).encode()
     stream = f"bench-{scene_name}-{random.randrange(1 << 30)}"
     # bodies pre-encoded, so the client's JSON work does not count against either path
@@ -100,13 +120,37 @@ def run_case(client: httpx.Client, rule: str, gateway: str, scene_name: str, n: 
         sources[out["source"]] = sources.get(out["source"], 0) + 1
         reason = out["fallback_reason"] or "none"
         fallbacks[reason] = fallbacks.get(reason, 0) + 1
+    return {"direct": direct, "via": via, "sources": sources, "fallbacks": fallbacks}
+
+
+def summarise(rounds: list[dict], budget_ms: float) -> dict:
+    """Pooled percentiles, and the added p50 as the median (and range) over the rounds."""
+    direct = [v for r in rounds for v in r["direct"]]
+    via = [v for r in rounds for v in r["via"]]
+    added = [pct(r["via"], 0.5) - pct(r["direct"], 0.5) for r in rounds]
+    sources: dict[str, int] = {}
+    fallbacks: dict[str, int] = {}
+    for r in rounds:
+        for into, counts in ((sources, r["sources"]), (fallbacks, r["fallbacks"])):
+            for key, count in counts.items():
+                into[key] = into.get(key, 0) + count
     return {
         "direct_p50": pct(direct, 0.5), "direct_p99": pct(direct, 0.99),
         "gateway_p50": pct(via, 0.5), "gateway_p99": pct(via, 0.99), "gateway_max": max(via),
-        "added_p50": pct(via, 0.5) - pct(direct, 0.5),
+        "added_p50": statistics.median(added), "added_p50_min": min(added),
+        "added_p50_max": max(added), "added_p50_rounds": added,
         "over_budget": sum(v > budget_ms for v in via), "sources": sources,
         "fallbacks": fallbacks,
     }
+
+
+def cpu_model() -> str:
+    """The CPU's model name (Linux), else the platform's processor string."""
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    return platform.processor() or "unknown CPU"
 
 
 def over_budget_counter(client: httpx.Client, gateway: str) -> float:
@@ -119,7 +163,9 @@ def over_budget_counter(client: httpx.Client, gateway: str) -> float:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--requests", type=int, default=1000, help="per case")
+    parser.add_argument("--requests", type=int, default=1000, help="per case, all rounds")
+    parser.add_argument("--rounds", type=int, default=5,
+                        help="rounds per case, the cases taking turns (see above)")
     parser.add_argument("--budget-ms", type=float, default=50.0)
     parser.add_argument("--healthy-ms", type=float, default=10.0,
                         help="the healthy fake MLLM's answer time")
@@ -134,21 +180,21 @@ def main(argv: list[str] | None = None) -> int:
     procs: list[subprocess.Popen] = []
     tmp = Path(tempfile.mkdtemp(prefix="gw-bench-"))
     try:
-        rule_port = free_port()
+        rule_port, dead_port, *ports = free_ports(7)  # rule, dead MLLM, 2 fakes, 3 gateways
         procs.append(start(["cli.main", "serve", "rule", "--host", "127.0.0.1",
                             "--port", str(rule_port)]))
         rule = f"http://127.0.0.1:{rule_port}"
         mllms = {"healthy": ("healthy", args.healthy_ms), "slow": ("slow", args.slow_ms)}
-        mllm_urls = {"dead": f"http://127.0.0.1:{free_port()}"}
+        mllm_urls = {"dead": f"http://127.0.0.1:{dead_port}"}
         for name, (behaviour, delay_ms) in mllms.items():
-            port = free_port()
+            port = ports.pop()
             procs.append(start(["gateway.fakes", "mllm", "--port", str(port), "--behaviour",
                                 behaviour, "--delay-s", str(delay_ms / 1e3), "--action",
                                 "early_warning", "--brake-probability", "0.3"]))
             mllm_urls[name] = f"http://127.0.0.1:{port}"
         gateways = {}
         for name in ("healthy", "slow", "dead"):
-            port = free_port()
+            port = ports.pop()
             procs.append(start(["cli.main", "serve", "gateway", "--host", "127.0.0.1",
                                 "--port", str(port), "--rule-url", rule, "--mllm-url",
                                 mllm_urls[name], "--log-path", str(tmp / f"{name}.jsonl")]))
@@ -157,13 +203,20 @@ def main(argv: list[str] | None = None) -> int:
             if url != mllm_urls["dead"]:
                 wait_ready(url)
 
-        results, counted = {}, {}
+        cases = [(mllm, scene) for mllm in ("healthy", "slow", "dead")
+                 for scene in ("clear", "hazard")]
+        per_round = max(1, args.requests // args.rounds)
+        rounds: dict[str, list[dict]] = {f"{m}/{s}": [] for m, s in cases}
+        load_before = os.getloadavg()
         with httpx.Client(timeout=10) as client:
-            for mllm in ("healthy", "slow", "dead"):
-                for scene in ("clear", "hazard"):
-                    results[f"{mllm}/{scene}"] = run_case(client, rule, gateways[mllm], scene,
-                                                          args.requests, args.budget_ms, frame)
-                counted[mllm] = over_budget_counter(client, gateways[mllm])
+            for _ in range(args.rounds):
+                for mllm, scene in random.sample(cases, len(cases)):
+                    rounds[f"{mllm}/{scene}"].append(run_round(
+                        client, rule, gateways[mllm], scene, per_round, args.budget_ms, frame))
+            counted = {mllm: over_budget_counter(client, gateways[mllm])
+                       for mllm in ("healthy", "slow", "dead")}
+        load_after = os.getloadavg()
+        results = {case: summarise(rs, args.budget_ms) for case, rs in rounds.items()}
     finally:
         for proc in procs:
             proc.send_signal(signal.SIGTERM)
@@ -173,19 +226,21 @@ def main(argv: list[str] | None = None) -> int:
             except subprocess.TimeoutExpired:
                 proc.kill()
 
-    machine = (f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-               f"Python {platform.python_version()}")
-    print(f"machine: {machine}; {args.requests} requests per case, budget {args.budget_ms} ms,"
-          f" frame {args.frame_bytes} B, healthy MLLM {args.healthy_ms} ms, slow "
-          f"{args.slow_ms} ms")
+    machine = (f"{cpu_model()}, {platform.machine()}, {os.cpu_count()} cores, "
+               f"Python {platform.python_version()}, load average {load_before[0]:.1f} before, "
+               f"{load_after[0]:.1f} after")
+    print(f"machine: {machine}")
+    print(f"{per_round * args.rounds} requests per case in {args.rounds} rounds, budget "
+          f"{args.budget_ms} ms, frame {args.frame_bytes} B, healthy MLLM {args.healthy_ms} ms,"
+          f" slow {args.slow_ms} ms; added p50: median over the rounds [min, max]")
     print("| MLLM / scene | rule p50 | rule p99 | gateway p50 | gateway p99 | gateway max "
           "| added p50 | over budget | sources | fallbacks |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for case, r in results.items():
         print(f"| {case} | {r['direct_p50']:.2f} | {r['direct_p99']:.2f} | "
               f"{r['gateway_p50']:.2f} | {r['gateway_p99']:.2f} | {r['gateway_max']:.2f} | "
-              f"{r['added_p50']:+.2f} | {r['over_budget']} | {r['sources']} | "
-              f"{r['fallbacks']} |")
+              f"{r['added_p50']:+.2f} [{r['added_p50_min']:+.2f}, {r['added_p50_max']:+.2f}] | "
+              f"{r['over_budget']} | {r['sources']} | {r['fallbacks']} |")
     print("gateway's own over_budget counter (both scenes, warm-up included): "
           + ", ".join(f"{k} {v:g}" for k, v in counted.items()))
     if args.out:
