@@ -20,7 +20,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
 from fastapi.responses import Response
-from starlette.types import ASGIApp
+from starlette.types import Receive, Scope, Send
 
 from proto import DecideRequest, DecideResponse, Limits, Scene
 from services.common import ServiceError, install_common, parse_body
@@ -50,15 +50,21 @@ WARM_UP_SCENE = Scene.model_validate({
 
 
 class _GatewayApp(FastAPI):
-    """FastAPI with `DecideFastPath` in front of Starlette's own middleware, so that a
-    well-formed /v1/decide request skips that layer too (an exception there still becomes
-    a 500: uvicorn answers it)."""
+    """FastAPI with `DecideFastPath` in front of all of it: a well-formed /v1/decide request
+    skips FastAPI's own per-request work too (its telemetry check, ~5 us hot, and Starlette's
+    error middleware; an exception there still becomes a 500: uvicorn answers it)."""
 
-    fast_path: Callable[[ASGIApp], ASGIApp] | None = None
+    fast_path: DecideFastPath | None = None
 
-    def build_middleware_stack(self) -> ASGIApp:
-        stack = super().build_middleware_stack()
-        return stack if self.fast_path is None else self.fast_path(stack)
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if self.fast_path is None:
+            await super().__call__(scope, receive, send)
+        else:
+            await self.fast_path(scope, receive, send)
+
+    async def call_fastapi(self, scope: Scope, receive: Receive, send: Send) -> None:
+        """FastAPI itself: where the fast path sends everything it does not answer."""
+        await super().__call__(scope, receive, send)
 
 
 def build_service(settings: GatewaySettings, *, rule: RuleClient | None = None,
@@ -105,9 +111,8 @@ def create_app(settings: GatewaySettings | None = None, *, rule: RuleClient | No
     install_common(app, registry=metrics.registry, ready=lambda: "service" in holder)
     # well-formed /v1/decide requests skip FastAPI's per-request layers; the route below
     # answers everything else (413, 422, 503) and documents the endpoint
-    app.fast_path = lambda stack: DecideFastPath(stack, holder=holder, limits=limits,
-                                                 max_body_bytes=settings.max_body_bytes,
-                                                 clock=clock)
+    app.fast_path = DecideFastPath(app.call_fastapi, holder=holder, limits=limits,
+                                   max_body_bytes=settings.max_body_bytes, clock=clock)
 
     _document_request_body(app, DecideRequest)
 
