@@ -13,15 +13,17 @@ agents that can come near the ego are rolled out at all (the broad phase).
 
 from __future__ import annotations
 
+import functools
 import itertools
 import operator
+import struct
 from collections.abc import Iterable
 from dataclasses import dataclass
 from enum import IntEnum
 
 import numpy as np
 
-from proto import Agent
+from proto import Agent, PredictedPose
 
 __all__ = ["AgentRollout", "AgentTable", "pack_agents", "reach_bounds", "rollout_agents",
            "rollout_table"]
@@ -38,60 +40,126 @@ class StateIdx(IntEnum):
     WIDTH = 7
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class PredictionGroup:
     """Agents whose predictions share time stamps (a motion head gives all the same)."""
 
     members: np.ndarray  # (k,) agent indices
     knot_t: np.ndarray  # (m,) [s] knot times, 0 first
-    knots: np.ndarray  # (k, m, 3) x, y, unwrapped heading
+    knots: np.ndarray  # (m, k, 3) x, y, unwrapped heading; knot-major, as reductions want
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class AgentTable:
     state: np.ndarray  # (n_agents, 8) indexed by StateIdx
     predicted: np.ndarray  # (n_agents,) bool
     groups: tuple[PredictionGroup, ...]
+    group_of: np.ndarray  # (n_agents,) index into groups, -1 for kinematic agents
+    row_of: np.ndarray  # (n_agents,) the agent's place in its group's members
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class AgentRollout:
-    poses: np.ndarray  # (n_agents, n_times, 3) box-centre x, y, heading
+    """Centres and headings on a time grid, time-major, the centres as complex numbers
+    x + iy: every later step gathers over time, and turns positions into another frame,
+    which for complex numbers is one product."""
+
+    where: np.ndarray  # (n_times, n_agents) complex box centre x + iy
+    heading: np.ndarray  # (n_times, n_agents) [rad]
     length: np.ndarray  # (n_agents,) [m]
     width: np.ndarray  # (n_agents,) [m]
 
+    @property
+    def poses(self) -> np.ndarray:
+        """(n_agents, n_times, 3) x, y, heading, agent-major (a new array)."""
+        return np.stack((self.where.real.T, self.where.imag.T, self.heading.T), axis=-1)
 
-_STATE = operator.attrgetter("x", "y", "heading", "speed", "acceleration", "yaw_rate", "length",
+
+# a pydantic model keeps its field values in its __dict__: reading them there with one
+# itemgetter per object costs half of reading them as attributes (measured here)
+_STATE = operator.itemgetter("x", "y", "heading", "speed", "acceleration", "yaw_rate", "length",
                              "width")
-_POSE = operator.attrgetter("x", "y", "heading")
-_T = operator.attrgetter("t")
-
-
-def _poses_of(items: Iterable[object]) -> np.ndarray:
-    """(x, y, heading) of model objects -> (n, 3); attrgetter + fromiter is the fastest."""
-    return np.fromiter(itertools.chain.from_iterable(map(_POSE, items)), float).reshape(-1, 3)
+# a PredictedPose's __dict__ holds its fields in their declared order, read as they come
+if list(PredictedPose.model_fields) != ["t", "x", "y", "heading"]:
+    raise ImportError("rule_aeb.agents reads PredictedPose fields as t, x, y, heading")
+_PREDICTION = operator.itemgetter("prediction")
+_chain = itertools.chain.from_iterable
 
 
 def pack_agents(agents: list[Agent]) -> AgentTable:
     """The agents as arrays (reading the models is per agent by necessity; nothing after)."""
     n = len(agents)
-    state = np.fromiter(itertools.chain.from_iterable(map(_STATE, agents)), float,
-                        count=8 * n).reshape(n, 8)
-    predicted = np.array([a.prediction is not None for a in agents], dtype=bool)
+    fields = list(map(vars, agents))
+    state = _floats(_chain(map(_STATE, fields)), 8 * n).reshape(n, 8)
+    predictions = list(map(_PREDICTION, fields))
+    if predictions.count(None) == n:
+        return AgentTable(state, *_no_predictions(n))
+    members = [i for i, p in enumerate(predictions) if p is not None]
+    predicted = np.zeros(n, dtype=bool)
+    predicted[members] = True
+    group_of = np.full(n, -1)
+    row_of = np.zeros(n, dtype=int)
+    groups = _prediction_groups(state, members, [predictions[i] for i in members])
+    for g, group in enumerate(groups):
+        group_of[group.members] = g
+        row_of[group.members] = np.arange(len(group.members))
+    return AgentTable(state, predicted, groups, group_of, row_of)
+
+
+def _floats(values: Iterable[float], count: int) -> np.ndarray:
+    """`count` Python floats -> a read-only array. `struct` converts them at half the cost
+    of `np.fromiter` here (measured)."""
+    return np.frombuffer(_packer(count).pack(*values))
+
+
+@functools.lru_cache(maxsize=64)
+def _packer(count: int) -> struct.Struct:
+    return struct.Struct(f"{count}d")
+
+
+@functools.lru_cache(maxsize=64)
+def _no_predictions(n: int) -> tuple[np.ndarray, tuple[()], np.ndarray, np.ndarray]:
+    """predicted, groups, group_of, row_of of a table without predictions (read-only)."""
+    arrays = np.zeros(n, dtype=bool), np.full(n, -1), np.zeros(n, dtype=int)
+    for array in arrays:
+        array.flags.writeable = False
+    return arrays[0], (), arrays[1], arrays[2]
+
+
+def _prediction_groups(state: np.ndarray, members: list[int], predictions: list[list]
+                       ) -> tuple[PredictionGroup, ...]:
+    """The predicted agents grouped by their time stamps, all poses read in one pass."""
+    counts = list(map(len, predictions))
+    flat = _floats(_chain(map(dict.values, map(vars, _chain(predictions)))),
+                   4 * sum(counts)).reshape(-1, 4)  # (total, 4) t, x, y, heading
+    if min(counts) == max(counts):
+        rows = flat.reshape(len(members), counts[0], 4)
+        if np.array_equal(rows[:, :, 0], np.broadcast_to(rows[0, :, 0], rows.shape[:2])):
+            # the common case: shared time stamps
+            return (_group(state, np.array(members), rows[0, :, 0], rows[:, :, 1:]),)
     by_stamps: dict[tuple[float, ...], list[int]] = {}
-    for i in np.nonzero(predicted)[0].tolist():
-        by_stamps.setdefault(tuple(map(_T, agents[i].prediction or ())), []).append(i)
+    starts = np.cumsum([0, *counts]).tolist()
+    for k in range(len(members)):
+        by_stamps.setdefault(tuple(flat[starts[k]:starts[k + 1], 0].tolist()), []).append(k)
     groups = []
-    for stamps, members in by_stamps.items():
-        knots = np.empty((len(members), 1 + len(stamps), 3))
-        knots[:, 0] = state[members, :3]
-        knots[:, 1:] = _poses_of(itertools.chain.from_iterable(
-            agents[i].prediction or () for i in members)).reshape(len(members), len(stamps), 3)
-        turn = np.diff(knots[..., 2], axis=1)  # unwrap: each turn taken the short way
-        knots[:, 1:, 2] = knots[:, :1, 2] + np.cumsum((turn + np.pi) % (2 * np.pi) - np.pi,
-                                                      axis=1)
-        groups.append(PredictionGroup(np.array(members), np.array((0.0, *stamps)), knots))
-    return AgentTable(state=state, predicted=predicted, groups=tuple(groups))
+    for stamps, ks in by_stamps.items():
+        rows = np.concatenate([flat[starts[k]:starts[k + 1], 1:] for k in ks])
+        groups.append(_group(state, np.array([members[k] for k in ks]), np.array(stamps),
+                             rows.reshape(len(ks), len(stamps), 3)))
+    return tuple(groups)
+
+
+def _group(state: np.ndarray, members: np.ndarray, stamps: np.ndarray, poses: np.ndarray
+           ) -> PredictionGroup:
+    """Knots from the current poses (t = 0) through the predicted ones (k, m, 3), with the
+    headings unwrapped so that each turn is taken the short way."""
+    knots = np.empty((1 + len(stamps), len(members), 3))
+    knots[0] = state[members, :3]
+    knots[1:] = poses.transpose(1, 0, 2)
+    heading = knots[:, :, 2]
+    turn = heading[1:] - heading[:-1]
+    heading[1:] = heading[0] + np.cumsum((turn + np.pi) % (2 * np.pi) - np.pi, axis=0)
+    return PredictionGroup(members, np.concatenate(((0.0,), stamps)), knots)
 
 
 def reach_bounds(table: AgentTable, horizon: float) -> tuple[np.ndarray, np.ndarray]:
@@ -102,82 +170,88 @@ def reach_bounds(table: AgentTable, horizon: float) -> tuple[np.ndarray, np.ndar
     grown by the last segment's extrapolation past the last knot.
     """
     s = table.state
-    reach = 0.5 * np.hypot(s[:, StateIdx.LENGTH], s[:, StateIdx.WIDTH])
+    reach = 0.5 * np.hypot(s[:, StateIdx.LENGTH], s[:, StateIdx.WIDTH])[:, None]
     v0, a = s[:, StateIdx.SPEED], s[:, StateIdx.ACCEL]
-    t_stop = np.divide(-v0, a, out=np.full_like(a, np.inf), where=a < -1e-6)
-    t_eff = np.minimum(horizon, t_stop)
-    arc = v0 * t_eff + 0.5 * a * t_eff**2  # [m] distance travelled by the end
-    heading = s[:, StateIdx.HEADING]
-    end = s[:, :2] + arc[:, None] * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
-    lo = np.minimum(s[:, :2], end)  # straight paths: the segment's two ends bound it
-    hi = np.maximum(s[:, :2], end)
+    t_eff = np.minimum(horizon, _stop_time(v0, a))
+    arc = (v0 * t_eff + 0.5 * a * t_eff**2)[:, None]  # [m] distance travelled by the end
+    xy = s[:, :2]
+    end = xy + arc * np.cos(s[:, StateIdx.HEADING, None] - _QUARTER_TURN)  # (cos, sin)
+    lo = np.minimum(xy, end)  # straight paths: the segment's two ends bound it
+    hi = np.maximum(xy, end)
     turning = s[:, StateIdx.YAW_RATE] != 0.0  # a turning path stays within `arc` of its start
-    lo[turning] = s[turning, :2] - arc[turning, None]
-    hi[turning] = s[turning, :2] + arc[turning, None]
-    lo -= reach[:, None]
-    hi += reach[:, None]
+    if np.count_nonzero(turning):
+        lo[turning] = xy[turning] - arc[turning]
+        hi[turning] = xy[turning] + arc[turning]
     for group in table.groups:
-        xy = group.knots[..., :2]  # (k, m, 2)
+        knots = group.knots[:, :, :2]  # (m, k, 2)
         extra = max(0.0, horizon - float(group.knot_t[-1]))
-        velocity = (xy[:, -1] - xy[:, -2]) / (group.knot_t[-1] - group.knot_t[-2])
-        tip = xy[:, -1] + velocity * extra
-        g_lo = np.minimum(xy.min(axis=1), tip)
-        g_hi = np.maximum(xy.max(axis=1), tip)
-        lo[group.members] = g_lo - reach[group.members, None]
-        hi[group.members] = g_hi + reach[group.members, None]
+        velocity = (knots[-1] - knots[-2]) / (group.knot_t[-1] - group.knot_t[-2])
+        tip = knots[-1] + velocity * extra
+        lo[group.members] = np.minimum(knots.min(axis=0), tip)
+        hi[group.members] = np.maximum(knots.max(axis=0), tip)
+    lo -= reach
+    hi += reach
     return lo, hi
 
 
-def _kinematic(state: np.ndarray, times: np.ndarray) -> np.ndarray:
-    """state (n, >= 6) by StateIdx -> poses (n, n_times, 3)."""
-    x0, y0, h0, v0, a, w = (state[:, i, None] for i in range(6))
-    braking = a < -1e-6  # [m/s^2] tinier decelerations never stop within a horizon
-    t_stop = np.divide(-v0, a, out=np.full_like(a, np.inf), where=braking)  # (n, 1) [s]
-    t_eff = np.minimum(times[None, :], t_stop)  # (n, n_times) time spent moving
+_QUARTER_TURN = np.array([0.0, 0.5 * np.pi])  # cos(h - this) = (cos h, sin h)
+
+
+def _stop_time(v0: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """[s] when a braking agent stops (inf for the others); tinier decelerations never stop
+    within a horizon."""
+    t_stop = np.empty_like(a)
+    t_stop.fill(np.inf)
+    return np.divide(-v0, a, out=t_stop, where=a < -1e-6)
+
+
+def _kinematic(state: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """state (n, >= 6) by StateIdx -> centres x + iy and headings, each (n_times, n)."""
+    start = np.ascontiguousarray(state[:, :2]).view(np.complex128)[:, 0]
+    h0, v0, a, w = state[:, 2], state[:, 3], state[:, 4], state[:, 5]
+    t = times[:, None]
+    t_eff = np.minimum(t, _stop_time(v0, a))  # (n_times, n) time spent moving
     arc = v0 * t_eff + 0.5 * a * t_eff**2  # distance along the path since t = 0
-    poses = np.empty((len(state), len(times), 3))
-    if w.any():
-        dist = np.diff(arc, axis=1)  # (n, n_times - 1)
-        h_mid = h0 + w * 0.5 * (times[1:] + times[:-1])
-        poses[:, 0, 0], poses[:, 0, 1] = x0[:, 0], y0[:, 0]
-        poses[:, 1:, 0] = x0 + np.cumsum(dist * np.cos(h_mid), axis=1)
-        poses[:, 1:, 1] = y0 + np.cumsum(dist * np.sin(h_mid), axis=1)
+    if np.count_nonzero(w):
+        h_mid = h0 + w * 0.5 * (times[1:] + times[:-1])[:, None]
+        where = np.empty((len(times), len(state)), dtype=np.complex128)
+        where[0] = start
+        where[1:] = start + np.cumsum((arc[1:] - arc[:-1]) * np.exp(1j * h_mid), axis=0)
     else:  # straight lines: the travelled arc along a fixed heading
-        poses[..., 0] = x0 + arc * np.cos(h0)
-        poses[..., 1] = y0 + arc * np.sin(h0)
-    poses[..., 2] = h0 + w * times
-    return poses
+        where = start + arc * np.exp(1j * h0)
+    return where, h0 + w * t
 
 
-def _interpolate(knot_t: np.ndarray, knots: np.ndarray, times: np.ndarray) -> np.ndarray:
-    """Agents sharing knot times (m,) with knots (n, m, 3) -> poses (n, n_times, 3)."""
-    seg = np.clip(np.searchsorted(knot_t, times, side="right") - 1, 0, len(knot_t) - 2)
-    t0, t1 = knot_t[seg], knot_t[seg + 1]  # (n_times,)
-    w = (times - t0) / (t1 - t0)  # > 1 past the last knot: extrapolate
-    p0, p1 = knots[:, seg], knots[:, seg + 1]  # (n, n_times, 3)
-    poses = p0 + w[None, :, None] * (p1 - p0)
-    poses[..., 2] = p0[..., 2] + np.minimum(w, 1.0)[None, :] * (p1[..., 2] - p0[..., 2])
-    return poses
+def _interpolate(knot_t: np.ndarray, knots: np.ndarray, times: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Agents sharing knot times (m,) with knots (m, n, 3) -> centres x + iy and headings,
+    each (n_times, n)."""
+    seg = np.searchsorted(knot_t[1:-1], times, side="right")  # (n_times,) in [0, m - 2]
+    t0, t1 = knot_t[seg], knot_t[seg + 1]
+    w = ((times - t0) / (t1 - t0))[:, None]  # > 1 past the last knot: extrapolate
+    p0, p1 = knots[seg], knots[seg + 1]  # (n_times, n, 3)
+    z0 = np.ascontiguousarray(p0[:, :, :2]).view(np.complex128)[:, :, 0]
+    z1 = np.ascontiguousarray(p1[:, :, :2]).view(np.complex128)[:, :, 0]
+    h0 = p0[:, :, 2]
+    return z0 + w * (z1 - z0), h0 + np.minimum(w, 1.0) * (p1[:, :, 2] - h0)
 
 
 def rollout_table(table: AgentTable, idcs: np.ndarray, times: np.ndarray) -> AgentRollout:
-    """The poses of agents `idcs` (in that order) at each of `times` (s, from 0)."""
-    poses = np.empty((len(idcs), len(times), 3))
-    predicted = table.predicted[idcs]
-    kinematic = ~predicted
-    if kinematic.any():
-        poses[kinematic] = _kinematic(table.state[idcs[kinematic]], times)
-    if predicted.any():
-        slot = np.full(len(table.state), -1)
-        slot[idcs] = np.arange(len(idcs))
-        for group in table.groups:
-            wanted = slot[group.members] >= 0
-            if wanted.any():
-                poses[slot[group.members[wanted]]] = _interpolate(
-                    group.knot_t, group.knots[wanted], times)
+    """The poses of agents `idcs` (in that order) at each of `times` (s, from 0).
+
+    Every agent is rolled out kinematically (one batch, cheaper than selecting who needs
+    it), then the predicted ones are overwritten by their predictions, group by group.
+    """
     state = table.state[idcs]
-    return AgentRollout(poses=poses, length=state[:, StateIdx.LENGTH],
-                        width=state[:, StateIdx.WIDTH])
+    where, heading = _kinematic(state, times)
+    if table.groups and np.count_nonzero(table.predicted[idcs]):
+        group_of, row_of = table.group_of[idcs], table.row_of[idcs]
+        for g, group in enumerate(table.groups):
+            slots = np.flatnonzero(group_of == g)
+            if len(slots):
+                where[:, slots], heading[:, slots] = _interpolate(
+                    group.knot_t, group.knots[:, row_of[slots]], times)
+    return AgentRollout(where, heading, state[:, StateIdx.LENGTH], state[:, StateIdx.WIDTH])
 
 
 def rollout_agents(agents: list[Agent], times: np.ndarray) -> AgentRollout:

@@ -48,16 +48,18 @@ class _Candidate:
 
 
 def drivable_area(scene: Scene) -> shapely.Geometry | None:
-    """The union of the scene's drivable-area polygons (repaired if self-intersecting).
+    """The union of the scene's drivable-area polygons.
 
-    Not prepared: it serves one or two predicates per assessment, fewer than preparing pays
-    for (measured: preparing costs more than the predicates it speeds up here).
+    The contract admits simple rings with an area only (`proto.Scene`), so no repair is
+    needed. Not prepared: it serves one or two predicates per assessment, fewer than
+    preparing pays for (measured: preparing costs more than the predicates it speeds up).
     """
-    if not scene.drivable_area:
+    rings = scene.drivable_area
+    if not rings:
         return None
-    polys = shapely.make_valid(shapely.polygons([np.asarray(r, dtype=float)
-                                                 for r in scene.drivable_area]))
-    return polys[0] if len(polys) == 1 else shapely.union_all(polys)
+    if len(rings) == 1:
+        return shapely.polygons(rings[0])
+    return shapely.union_all(shapely.polygons([np.asarray(r, dtype=float) for r in rings]))
 
 
 def _earliest(trig: Triggers, times: np.ndarray, bound: float, rule: str,
@@ -90,18 +92,21 @@ def assess(scene: Scene, config: RuleConfig | None = None) -> RuleDecision:
     area = drivable_area(scene)
     trig = evaluate_triggers(ego, sweep, rollout_table(table, nearby, grid), config, area)
 
-    step_trigger = trig.collision.any(axis=0) | (trig.ttc < config.ttc_threshold).any(axis=0)
-    exit_steps = np.nonzero(trig.off_area_steps)[0]
+    exit_steps = np.flatnonzero(trig.off_area_steps)
     exit_time = float(ego.times[exit_steps[0]]) if len(exit_steps) else None
-    if config.brake_on_drivable_area_exit:
-        step_trigger |= trig.off_area_steps
-    trigger_times = [round(float(t), 6) for t in ego.times[step_trigger]]
-
-    trigger = _earliest(trig, ego.times, config.ttc_threshold, "ttc", with_collisions=True)
+    trigger: _Candidate | None = None
+    step_trigger = None
+    if trig.hit:  # else nothing below can fire: skip the reductions
+        step_trigger = trig.collision.any(axis=0) | (trig.ttc < config.ttc_threshold).any(axis=0)
+        trigger = _earliest(trig, ego.times, config.ttc_threshold, "ttc", with_collisions=True)
     if config.brake_on_drivable_area_exit and exit_time is not None:
+        step_trigger = trig.off_area_steps if step_trigger is None \
+            else step_trigger | trig.off_area_steps
         area_cand = _Candidate(exit_time, _RULE_ORDER["drivable_area"], -1,
                                int(exit_steps[0]), "drivable_area", None)
         trigger = area_cand if trigger is None else min(trigger, area_cand)
+    trigger_times = [] if step_trigger is None else \
+        [round(t, 6) for t in ego.times[step_trigger].tolist()]
 
     chosen: _Candidate | None = trigger
     if config.policy == "paper":
@@ -112,7 +117,7 @@ def assess(scene: Scene, config: RuleConfig | None = None) -> RuleDecision:
         action = Action.EARLY_WARNING
     else:
         chosen = _earliest(trig, ego.times, config.warning_ttc, "warning_ttc",
-                           with_collisions=False)
+                           with_collisions=False) if trig.hit else None
         action = Action.EARLY_WARNING if chosen is not None else Action.NORMAL
 
     agent = (scene.agents[int(nearby[chosen.agent_index])]
@@ -124,7 +129,7 @@ def assess(scene: Scene, config: RuleConfig | None = None) -> RuleDecision:
                         step_time=round(float(ego.times[chosen.step]), 6),
                         infraction_time=round(chosen.infraction_time, 6), ttc=chosen.ttc)
     contact = trig.contact_time
-    ttc_value = float(contact.min()) if np.isfinite(contact).any() else None
+    ttc_value = float(contact.min()) if trig.hit and np.isfinite(contact).any() else None
     return RuleDecision(
         action=action,
         brake=action is Action.EMERGENCY_BRAKING,

@@ -19,6 +19,7 @@ its last point the path goes straight on and the speed stays at the last segment
 from __future__ import annotations
 
 import bisect
+import functools
 import math
 from dataclasses import dataclass
 
@@ -37,6 +38,8 @@ class EgoRollout:
     times: np.ndarray  # (n_steps + 1,) [s]
     length: float
     width: float
+    direction: np.ndarray  # (n_steps + 1, 2) cos, sin of the heading, for the box tests
+    box: tuple[float, float, float, float]  # x_min, y_min, x_max, y_max of the centres
 
 
 _EXTENSION_SEGMENTS = 3  # path continued past the plan's end, for the lookahead
@@ -90,40 +93,16 @@ def _planned_path(scene: Scene, half_wheelbase: float) -> tuple[list[float], lis
     return xs, ys, arc, times
 
 
-class _Path:
-    """The rear-axle path as plain lists, for the scalar per-step loop (no numpy per call)."""
-
-    def __init__(self, xs: list[float], ys: list[float], arc: list[float]) -> None:
-        self.xs, self.ys, self.arc = xs, ys, arc
-        last = len(arc) - 1
-        first = last - 1
-        while first > 0 and arc[last] - arc[first] < 1e-6:
-            first -= 1
-        span = arc[last] - arc[first]
-        self.end_dir = ((0.0, 0.0) if span < 1e-6 else
-                        ((xs[last] - xs[first]) / span, (ys[last] - ys[first]) / span))
-
-    def point_at(self, s: float) -> tuple[float, float]:
-        """The path point at arc length s, going straight on past the end."""
-        arc = self.arc
-        if s >= arc[-1]:
-            extra = s - arc[-1]
-            return self.xs[-1] + self.end_dir[0] * extra, self.ys[-1] + self.end_dir[1] * extra
-        i = max(1, bisect.bisect_right(arc, s))
-        span = arc[i] - arc[i - 1]
-        w = 0.0 if span < 1e-9 else (s - arc[i - 1]) / span
-        return (self.xs[i - 1] + w * (self.xs[i] - self.xs[i - 1]),
-                self.ys[i - 1] + w * (self.ys[i] - self.ys[i - 1]))
-
-
-def _pure_pursuit(x: float, y: float, heading: float, target: tuple[float, float],
-                  wheelbase: float) -> float:
-    dx, dy = target[0] - x, target[1] - y
-    dist = math.hypot(dx, dy)
-    if dist < 1e-6:
-        return 0.0
-    alpha = math.atan2(dy, dx) - heading
-    return math.atan2(2.0 * wheelbase * math.sin(alpha), dist)
+def _end_direction(xs: list[float], ys: list[float], arc: list[float]) -> tuple[float, float]:
+    """The unit direction in which the path goes straight on past its end (zero if none)."""
+    last = len(arc) - 1
+    first = last - 1
+    while first > 0 and arc[last] - arc[first] < 1e-6:
+        first -= 1
+    span = arc[last] - arc[first]
+    if span < 1e-6:
+        return 0.0, 0.0
+    return (xs[last] - xs[first]) / span, (ys[last] - ys[first]) / span
 
 
 def _reference(arc: list[float], times: list[float], n: int, dt: float
@@ -142,7 +121,12 @@ def _reference(arc: list[float], times: list[float], n: int, dt: float
 
 
 def rollout_ego(scene: Scene, config: RuleConfig) -> EgoRollout:
-    """Roll the ego out along its plan for `config.n_steps` steps of `config.dt`."""
+    """Roll the ego out along its plan for `config.n_steps` steps of `config.dt`.
+
+    The loop is scalar Python with pure pursuit and the path lookup written inline: 15
+    steps of a handful of floats, where numpy's per-call cost and Python's per-call cost
+    of small helpers would dominate (measured: the helpers cost a third of the loop).
+    """
     ego = scene.ego
     wheelbase = ego.wheelbase if ego.wheelbase is not None else config.wheelbase_ratio * ego.length
     half_wb = 0.5 * wheelbase
@@ -150,24 +134,22 @@ def rollout_ego(scene: Scene, config: RuleConfig) -> EgoRollout:
     dt, n = config.dt, config.n_steps
     x, y = xs[0], ys[0]
     heading, v, s = ego.heading, ego.speed, 0.0
-    lane = _Path(xs, ys, arc)
+    end_s, end_x, end_y = arc[-1], xs[-1], ys[-1]
+    end_dx, end_dy = _end_direction(xs, ys, arc)
     s_ref, v_ref = _reference(arc[:len(plan_times)], plan_times, n, dt)
     a_ref = [(v_ref[k + 1] - v_ref[k]) / dt for k in range(n)]
 
     min_look, look_time = config.min_lookahead, config.lookahead_time
     max_steer, max_accel, max_decel = config.max_steer, config.max_accel, config.max_decel
+    two_wb = 2.0 * wheelbase
+    cos, sin, tan, atan2, hypot = math.cos, math.sin, math.tan, math.atan2, math.hypot
+    search = bisect.bisect_right
 
-    def steer_command(v_now: float, s_now: float) -> float:
-        lookahead = v_now * look_time
-        delta = _pure_pursuit(x, y, heading, lane.point_at(s_now + (
-            lookahead if lookahead > min_look else min_look)), wheelbase)
-        return max_steer if delta > max_steer else -max_steer if delta < -max_steer else delta
-
-    steer = steer_command(v, s)  # assume the ego is already following its plan
-    out = [(ego.x, ego.y, ego.heading, v)]
+    cos_h, sin_h = cos(heading), sin(heading)
+    px, py, ph, pv, pc, ps = [ego.x], [ego.y], [heading], [v], [cos_h], [sin_h]
     max_dsteer = config.max_steer_rate * dt
     omega = config.speed_gain
-    cos, sin, tan = math.cos, math.sin, math.tan
+    steer = 0.0
     for k in range(n):
         a = a_ref[k] + 2 * omega * (v_ref[k] - v) + omega * omega * (s_ref[k] - s)
         a = max_accel if a > max_accel else -max_decel if a < -max_decel else a
@@ -177,21 +159,55 @@ def rollout_ego(scene: Scene, config: RuleConfig) -> EgoRollout:
         else:
             ds = v * dt + 0.5 * a * dt * dt
             v_new = v + a * dt
-        turn = steer_command(v, s) - steer
-        steer += max_dsteer if turn > max_dsteer else -max_dsteer if turn < -max_dsteer else turn
+        # pure pursuit towards the path point one lookahead ahead, clipped to the lock
+        lookahead = v * look_time
+        at = s + (lookahead if lookahead > min_look else min_look)
+        if at >= end_s:  # straight on past the end
+            tx, ty = end_x + end_dx * (at - end_s), end_y + end_dy * (at - end_s)
+        else:
+            i = search(arc, at) or 1
+            span = arc[i] - arc[i - 1]
+            w = 0.0 if span < 1e-9 else (at - arc[i - 1]) / span
+            tx = xs[i - 1] + w * (xs[i] - xs[i - 1])
+            ty = ys[i - 1] + w * (ys[i] - ys[i - 1])
+        dx, dy = tx - x, ty - y
+        dist = hypot(dx, dy)
+        delta = 0.0 if dist < 1e-6 else atan2(two_wb * sin(atan2(dy, dx) - heading), dist)
+        delta = max_steer if delta > max_steer else -max_steer if delta < -max_steer else delta
+        if k == 0:
+            steer = delta  # the ego is taken to be following its plan already
+        else:
+            turn = delta - steer
+            steer += (max_dsteer if turn > max_dsteer else -max_dsteer if turn < -max_dsteer
+                      else turn)
         curvature = tan(steer) / wheelbase
         dtheta = curvature * ds
+        heading_new = heading + dtheta
+        cos_new, sin_new = cos(heading_new), sin(heading_new)
         if -1e-9 < dtheta < 1e-9:
-            x += ds * cos(heading)
-            y += ds * sin(heading)
+            x += ds * cos_h
+            y += ds * sin_h
         else:
-            x += (sin(heading + dtheta) - sin(heading)) / curvature
-            y -= (cos(heading + dtheta) - cos(heading)) / curvature
-        heading += dtheta
+            x += (sin_new - sin_h) / curvature
+            y -= (cos_new - cos_h) / curvature
+        heading, cos_h, sin_h = heading_new, cos_new, sin_new
         s += ds
         v = v_new
-        out.append((x + half_wb * cos(heading), y + half_wb * sin(heading), heading, v))
-    state = np.array(out)  # (n + 1, 4)
+        px.append(x + half_wb * cos_h)
+        py.append(y + half_wb * sin_h)
+        ph.append(heading)
+        pv.append(v)
+        pc.append(cos_h)
+        ps.append(sin_h)
+    rows = np.array((px, py, ph, pc, ps, pv)).T  # (n + 1, 6), one conversion for all
+    return EgoRollout(poses=rows[:, :3], speeds=rows[:, 5], times=_times(n, dt),
+                      length=ego.length, width=ego.width, direction=rows[:, 3:5],
+                      box=(min(px), min(py), max(px), max(py)))
+
+
+@functools.lru_cache(maxsize=64)
+def _times(n: int, dt: float) -> np.ndarray:
+    """t = 0, dt, ..., n dt, read-only and shared."""
     times = np.arange(n + 1) * dt
-    return EgoRollout(poses=state[:, :3], speeds=state[:, 3], times=times,
-                      length=ego.length, width=ego.width)
+    times.flags.writeable = False
+    return times

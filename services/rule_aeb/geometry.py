@@ -2,10 +2,11 @@
 
 Poses are arrays whose last axis is indexed by `PoseIdx` (x, y, heading); a box adds a
 length and a width. Two boxes overlap (touching counts) exactly when no separating axis
-exists among their four edge normals (the separating axis theorem). The test runs in numpy
-on poses directly: measured on the reference machine, shapely needs 1.6 us to build a box
-polygon and 3.6 us per `intersects`, so the 113 candidate pairs of a 100-agent scene alone
-took 0.76 ms, beyond the whole 0.3 ms budget. Shapely does the arbitrary polygons (the
+exists among their four edge normals (the separating axis theorem), tested in the frame of
+the first box (`overlap_in_frame`). The test runs in numpy on poses directly: measured on
+the reference machine, shapely needs 1.6 us to build a box polygon and 3.6 us per
+`intersects`, so the 113 candidate pairs of a 100-agent scene alone took 0.76 ms, beyond
+the whole 0.3 ms budget. Shapely does the arbitrary polygons (the
 drivable area), and the tests check this function against `shapely.intersects`.
 """
 
@@ -15,7 +16,7 @@ from enum import IntEnum
 
 import numpy as np
 
-__all__ = ["PoseIdx", "box_corners", "boxes_overlap", "circles_may_touch"]
+__all__ = ["PoseIdx", "box_corners", "boxes_overlap", "overlap_in_frame"]
 
 
 class PoseIdx(IntEnum):
@@ -41,30 +42,33 @@ def box_corners(poses: np.ndarray, length: np.ndarray | float,
     return np.stack([world_x, world_y], axis=-1)
 
 
-def circles_may_touch(centres_a: np.ndarray, radius_a: np.ndarray | float,
-                      centres_b: np.ndarray, radius_b: np.ndarray | float) -> np.ndarray:
-    """Cheap pre-filter: True where the bounding circles of two boxes intersect (broadcast)."""
-    gap = centres_a - centres_b
-    reach = np.asarray(radius_a) + np.asarray(radius_b)
-    return gap[..., 0] ** 2 + gap[..., 1] ** 2 <= reach**2
+def overlap_in_frame(rel: np.ndarray, cos_ab: np.ndarray, sin_ab: np.ndarray,
+                     half_la: float | np.ndarray, half_wa: float | np.ndarray,
+                     half_lb: float | np.ndarray, half_wb: float | np.ndarray) -> np.ndarray:
+    """The separating-axis test in the frame of box A (centred at 0, heading 0): box B's
+    centre at `rel` (complex x + iy), its heading's cos and sin in that frame -> bool.
+
+    Touching counts (a 1e-9 m tolerance). Callers that already hold positions in A's
+    frame (the rule's narrow phase) call this directly; `boxes_overlap` gets there first.
+    """
+    px, py = rel.real, rel.imag
+    ac, as_ = np.abs(cos_ab), np.abs(sin_ab)
+    eps = 1e-9
+    sep = np.abs(px) > half_lb * ac + half_wb * as_ + (half_la + eps)  # A's axes
+    sep |= np.abs(py) > half_lb * as_ + half_wb * ac + (half_wa + eps)
+    sep |= np.abs(px * cos_ab + py * sin_ab) > half_la * ac + half_wa * as_ + (half_lb + eps)
+    sep |= np.abs(py * cos_ab - px * sin_ab) > half_la * as_ + half_wa * ac + (half_wb + eps)
+    return ~sep  # B's axes: the last two
 
 
 def boxes_overlap(poses_a: np.ndarray, length_a: np.ndarray | float, width_a: np.ndarray | float,
                   poses_b: np.ndarray, length_b: np.ndarray | float, width_b: np.ndarray | float
                   ) -> np.ndarray:
     """Exact overlap of box pairs (broadcast over leading axes; touching counts) -> bool."""
-    ca, sa = np.cos(poses_a[..., PoseIdx.HEADING]), np.sin(poses_a[..., PoseIdx.HEADING])
-    cb, sb = np.cos(poses_b[..., PoseIdx.HEADING]), np.sin(poses_b[..., PoseIdx.HEADING])
-    dx = poses_b[..., PoseIdx.X] - poses_a[..., PoseIdx.X]
-    dy = poses_b[..., PoseIdx.Y] - poses_a[..., PoseIdx.Y]
-    hla, hwa = 0.5 * np.asarray(length_a), 0.5 * np.asarray(width_a)
-    hlb, hwb = 0.5 * np.asarray(length_b), 0.5 * np.asarray(width_b)
-    cos_ab = np.abs(ca * cb + sa * sb)  # |cos| of the heading difference
-    sin_ab = np.abs(sa * cb - ca * sb)
-    eps = 1e-9
-    # axes of A (its heading and its normal), then of B; project the centre gap and radii
-    sep = np.abs(dx * ca + dy * sa) > hla + hlb * cos_ab + hwb * sin_ab + eps
-    sep |= np.abs(-dx * sa + dy * ca) > hwa + hlb * sin_ab + hwb * cos_ab + eps
-    sep |= np.abs(dx * cb + dy * sb) > hlb + hla * cos_ab + hwa * sin_ab + eps
-    sep |= np.abs(-dx * sb + dy * cb) > hwb + hla * sin_ab + hwa * cos_ab + eps
-    return ~sep
+    ha, hb = poses_a[..., PoseIdx.HEADING], poses_b[..., PoseIdx.HEADING]
+    gap = (poses_b[..., PoseIdx.X] - poses_a[..., PoseIdx.X]) \
+        + 1j * (poses_b[..., PoseIdx.Y] - poses_a[..., PoseIdx.Y])
+    turn = hb - ha
+    return overlap_in_frame(gap * np.exp(-1j * ha), np.cos(turn), np.sin(turn),
+                            0.5 * np.asarray(length_a), 0.5 * np.asarray(width_a),
+                            0.5 * np.asarray(length_b), 0.5 * np.asarray(width_b))

@@ -23,6 +23,7 @@ stays clear of the ego's swept bounding box are dropped; bounding circles filter
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -32,7 +33,7 @@ import shapely
 from .agents import AgentRollout, AgentTable, reach_bounds
 from .config import RuleConfig
 from .ego import EgoRollout
-from .geometry import PoseIdx, box_corners, boxes_overlap, circles_may_touch
+from .geometry import PoseIdx, box_corners, boxes_overlap, overlap_in_frame
 
 __all__ = ["EgoSweep", "Triggers", "evaluate_triggers", "n_offsets", "nearby_agents",
            "sweep_ego"]
@@ -46,6 +47,7 @@ class Triggers:
     ttc: np.ndarray  # (n_agents, n_steps + 1) [s] TTC_t per agent, inf when none
     contact_time: np.ndarray  # (n_agents,) [s] first contact, refined within its step; inf
     off_area_steps: np.ndarray  # (n_steps + 1,) bool: ego footprint leaves the drivable area
+    hit: bool  # False: no collision and no TTC_t anywhere (the arrays above say nothing)
 
 
 def n_offsets(config: RuleConfig) -> int:
@@ -82,8 +84,9 @@ def _off_area(ego: EgoRollout, area: shapely.Geometry | None) -> np.ndarray:
     if area is None:
         return np.zeros(len(ego.times), dtype=bool)
     reach = 0.5 * math.hypot(ego.length, ego.width)
-    lo, hi = ego.poses[:, :2].min(axis=0) - reach, ego.poses[:, :2].max(axis=0) + reach
-    if shapely.covered_by(shapely.box(lo[0], lo[1], hi[0], hi[1]), area):
+    x_min, y_min, x_max, y_max = ego.box
+    if shapely.covered_by(shapely.box(x_min - reach, y_min - reach, x_max + reach,
+                                      y_max + reach), area):
         return np.zeros(len(ego.times), dtype=bool)  # the whole swept box is on the road
     corners = box_corners(ego.poses, ego.length, ego.width)  # (n_steps, 4, 2)
     return ~shapely.covered_by(shapely.polygons(corners), area)
@@ -101,32 +104,52 @@ def _offroad(agents: AgentRollout, idcs: np.ndarray, area: shapely.Geometry) -> 
 @dataclass(frozen=True)
 class EgoSweep:
     """The ego at each step t projected at constant velocity by offsets d = j dt (j = 0:
-    the step's own pose). Built once per assessment, shared by both phases."""
+    the step's own pose), as distances along its heading. Built once per assessment, shared
+    by both phases."""
 
-    poses: np.ndarray  # (n_steps, n_off + 1, 3)
+    advance: np.ndarray  # (n_steps, n_off + 1) [m] how far the projection has gone
     valid: np.ndarray  # (n_steps, n_off + 1) bool: offsets j >= 1 only while moving
     offsets: np.ndarray  # (n_off + 1,) [s]
+    later: np.ndarray  # (n_steps, n_off + 1) index of time t + d on the agents' grid
+    step_of: np.ndarray  # (n_steps * (n_off + 1),) the step k of a flat (k, j) index
+    offset_of: np.ndarray  # (n_steps * (n_off + 1),) the offset index j of it
+    centre: np.ndarray  # (n_steps, 1, 1) complex x + iy of the step's pose
+    frame: np.ndarray  # (n_steps, 1, 1) complex exp(-i heading): world -> step frame
     lo: np.ndarray  # (2,) bounding box of all valid projected centres
     hi: np.ndarray  # (2,)
 
 
+@functools.lru_cache(maxsize=64)
+def _offset_grid(n_steps: int, n_off1: int, dt: float) -> tuple[np.ndarray, ...]:
+    """offsets (n_off1,) [s], offset 0's mask, the index k + j (n_steps, n_off1), and k and j
+    of each flat index of that grid; read-only, shared by every assessment with this grid."""
+    offsets = dt * np.arange(n_off1)
+    step_of, offset_of = np.divmod(np.arange(n_steps * n_off1), n_off1)
+    later = step_of + offset_of
+    grid = (offsets, offsets == 0.0, later.reshape(n_steps, n_off1), step_of, offset_of)
+    for array in grid:
+        array.flags.writeable = False
+    return grid
+
+
 def sweep_ego(ego: EgoRollout, config: RuleConfig) -> EgoSweep:
-    n_off = n_offsets(config)
-    offsets = config.dt * np.arange(n_off + 1)
-    heading = ego.poses[:, PoseIdx.HEADING]
-    step = ego.speeds[:, None] * offsets[None, :]  # (n_steps, n_off + 1) [m]
-    poses = np.empty((len(heading), n_off + 1, 3))
-    poses[..., 0] = ego.poses[:, 0, None] + step * np.cos(heading)[:, None]
-    poses[..., 1] = ego.poses[:, 1, None] + step * np.sin(heading)[:, None]
-    poses[..., 2] = heading[:, None]
-    valid = np.empty((len(heading), n_off + 1), dtype=bool)
-    valid[:, 0] = True
-    valid[:, 1:] = (ego.speeds >= config.stopped_speed)[:, None]
+    """The constant-velocity projections of every step, and the box that holds them."""
+    n_steps = len(ego.times)
+    n_off1 = n_offsets(config) + 1
+    offsets, at_once, later, step_of, offset_of = _offset_grid(n_steps, n_off1, config.dt)
+    moving = ego.speeds >= config.stopped_speed
+    advance = ego.speeds[:, None] * offsets  # (n_steps, n_off + 1) [m]
+    valid = moving[:, None] | at_once  # j = 0 (C_t) is tested even when stopped
     # projections are straight: the step poses and their farthest valid ends bound them
-    last = np.where(valid[:, -1], n_off, 0)
-    ends = poses[np.arange(len(heading)), last, :2]
-    xy = np.concatenate([ego.poses[:, :2], ends])
-    return EgoSweep(poses, valid, offsets, xy.min(axis=0), xy.max(axis=0))
+    xy = ego.poses[:, :2]
+    ends = xy + (advance[:, -1] * moving)[:, None] * ego.direction
+    x_min, y_min, x_max, y_max = ego.box
+    lo = np.minimum.reduce(ends, axis=0)
+    hi = np.maximum.reduce(ends, axis=0)
+    centre = (xy[:, 0] + 1j * xy[:, 1])[:, None, None]
+    frame = (ego.direction[:, 0] - 1j * ego.direction[:, 1])[:, None, None]
+    return EgoSweep(advance, valid, offsets, later, step_of, offset_of, centre, frame,
+                    np.minimum(lo, (x_min, y_min)), np.maximum(hi, (x_max, y_max)))
 
 
 def nearby_agents(ego: EgoRollout, sweep: EgoSweep, table: AgentTable,
@@ -141,40 +164,56 @@ def nearby_agents(ego: EgoRollout, sweep: EgoSweep, table: AgentTable,
         return np.zeros(0, dtype=int)
     ego_radius = 0.5 * math.hypot(ego.length, ego.width)
     a_lo, a_hi = reach_bounds(table, float(ego.times[-1] + sweep.offsets[-1]))
-    near = ((a_lo <= sweep.hi + ego_radius) & (a_hi >= sweep.lo - ego_radius)).all(axis=1)
-    idcs = near.nonzero()[0]
+    near = (a_lo <= sweep.hi + ego_radius) & (a_hi >= sweep.lo - ego_radius)  # (n, 2)
+    idcs = np.flatnonzero(near[:, 0] & near[:, 1])
     behind = _from_behind(ego.poses[0], table.state[idcs, :2],
                           math.radians(config.rear_angle_deg))
     return idcs[~behind]
 
 
+@functools.lru_cache(maxsize=128)
+def _no_hits(n_agents: int, n_steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Read-only collision, TTC_t and contact arrays of a scene where nothing is hit."""
+    arrays = (np.zeros((n_agents, n_steps), dtype=bool), np.full((n_agents, n_steps), np.inf),
+              np.full(n_agents, np.inf))
+    for array in arrays:
+        array.flags.writeable = False
+    return arrays
+
+
 def evaluate_triggers(ego: EgoRollout, sweep: EgoSweep, agents: AgentRollout,
                       config: RuleConfig, area: shapely.Geometry | None) -> Triggers:
     """C_t and TTC_t for the agents given (usually `nearby_agents`' rollouts); `agents`
-    must cover times 0 .. (n_steps + n_offsets) dt."""
-    n_agents = len(agents.poses)
-    n_steps, n_off1 = sweep.valid.shape  # steps incl. t = 0; offsets incl. 0
+    must cover times 0 .. (n_steps + n_offsets) dt.
+
+    The pairs (agent, step t, offset d) compare the ego projected from step t by d with
+    the agent at t + d (d = 0 is C_t), in the frame of the ego at step t, where the
+    projection is a shift along x: the agents' positions are turned into each step's frame
+    once (as complex numbers: one product), bounding circles pick the candidate pairs, and
+    `geometry.overlap_in_frame`, the separating-axis test in that frame, decides them.
+    """
+    n_agents = len(agents.length)
+    n_steps = len(ego.times)
+    off_area = _off_area(ego, area)
+    if n_agents == 0:
+        return Triggers(*_no_hits(n_agents, n_steps), off_area, hit=False)
+    rel = (agents.where[sweep.later] - sweep.centre) * sweep.frame - sweep.advance[:, :, None]
+    # rel: (n_steps, n_off1, n_agents), the agent's centre in the projected ego's frame
+    half_l, half_w = 0.5 * agents.length, 0.5 * agents.width
+    reach = 0.5 * math.hypot(ego.length, ego.width) + np.hypot(half_l, half_w)
+    pairs = np.flatnonzero((np.abs(rel) <= reach) & sweep.valid[:, :, None])
+    if len(pairs) == 0:
+        return Triggers(*_no_hits(n_agents, n_steps), off_area, hit=False)
+    kj, ai = np.divmod(pairs, n_agents)
+    ki, ji = sweep.step_of[kj], sweep.offset_of[kj]
+    turn = agents.heading[ki + ji, ai] - ego.poses[ki, 2]  # the agent's heading, that frame
+    hit = overlap_in_frame(rel.ravel()[pairs], np.cos(turn), np.sin(turn), 0.5 * ego.length,
+                           0.5 * ego.width, half_l[ai], half_w[ai])
+    if not np.count_nonzero(hit):
+        return Triggers(*_no_hits(n_agents, n_steps), off_area, hit=False)
     collision = np.zeros((n_agents, n_steps), dtype=bool)
     ttc = np.full((n_agents, n_steps), np.inf)
     contact_time = np.full(n_agents, np.inf)
-    off_area = _off_area(ego, area)
-    if n_agents == 0:
-        return Triggers(collision, ttc, contact_time, off_area)
-    proj, valid, offsets = sweep.poses, sweep.valid, sweep.offsets
-    ego_radius = 0.5 * math.hypot(ego.length, ego.width)
-    length, width = agents.length, agents.width
-    radius = 0.5 * np.hypot(length, width)
-
-    # pairs (agent, step t, offset d): projected ego vs the agent at t + d; d = 0 is C_t
-    later = np.arange(n_steps)[:, None] + np.arange(n_off1)[None, :]  # (n_steps, n_off + 1)
-    future = agents.poses[:, later]  # (n_agents, n_steps, n_off + 1, 3)
-    cand = circles_may_touch(proj[None, ..., :2], ego_radius, future[..., :2],
-                             radius[:, None, None]) & valid[None]
-    ai, ki, ji = np.nonzero(cand)
-    hit = boxes_overlap(proj[ki, ji], ego.length, ego.width, future[ai, ki, ji],
-                        length[ai], width[ai])
-    if not hit.any():
-        return Triggers(collision, ttc, contact_time, off_area)
     at_once = ji == 0
     c_hit = hit & at_once
     collision[ai[c_hit], ki[c_hit]] = True
@@ -186,7 +225,7 @@ def evaluate_triggers(ego: EgoRollout, sweep: EgoSweep, agents: AgentRollout,
         offroad[hit_agents] = _offroad(agents, hit_agents, area)
         t_hit &= ~offroad[ai]
     # the smallest offset per (agent, step); where C_t holds TTC_t is 0, and C_t covers it
-    np.minimum.at(ttc, (ai[t_hit], ki[t_hit]), offsets[ji[t_hit]])
+    np.minimum.at(ttc, (ai[t_hit], ki[t_hit]), sweep.offsets[ji[t_hit]])
     ttc[collision] = np.inf
 
     hit_any = collision.any(axis=1)
@@ -197,4 +236,4 @@ def evaluate_triggers(ego: EgoRollout, sweep: EgoSweep, agents: AgentRollout,
         if step > 0:
             at_step = np.nonzero(first == step)[0]
             contact_time[at_step] = _refine(ego, agents, at_step, step)
-    return Triggers(collision, ttc, contact_time, off_area)
+    return Triggers(collision, ttc, contact_time, off_area, hit=True)
