@@ -66,15 +66,17 @@ class DecideFastPath:
         request_id = _header(scope, b"x-request-id")[:128] or uuid.uuid4().hex
         response, count = await service.decide_deferred(request, request_id=request_id,
                                                         received_at=received_at)
+        done_at = None
         try:  # (logged already; the metrics can wait until the answer has left)
             answer = response.model_dump_json().encode()
+            done_at = self._clock()
             await send({"type": "http.response.start", "status": 200, "headers": [
                 (b"content-type", b"application/json"),
                 (b"content-length", str(len(answer)).encode()),
                 (b"x-request-id", request_id.encode("latin-1", "replace"))]})
             await send({"type": "http.response.body", "body": answer})
         finally:
-            count()
+            count(done_at)
 
 
 def _header(scope: Scope, name: bytes) -> str:

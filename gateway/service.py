@@ -136,14 +136,16 @@ class DecideService:
         """The decision for one request, within its budget (see the module docstring)."""
         response, count = await self.decide_deferred(request, request_id=request_id,
                                                      received_at=received_at)
-        count()
+        count(None)
         return response
 
     async def decide_deferred(self, request: DecideRequest, *, request_id: str | None = None,
                               received_at: float | None = None
-                              ) -> tuple[DecideResponse, Callable[[], None]]:
-        """`decide`, with its metrics left to the callable returned: the HTTP path counts
-        once the answer has left. The decision is logged before this returns."""
+                              ) -> tuple[DecideResponse, Callable[[float | None], None]]:
+        """`decide`, with its metrics left to the callable returned, which takes the time
+        (this service's clock) the answer was ready to leave: the HTTP path counts once the
+        answer has left, timed before it was written (a write that wakes the client may let
+        the client run first). The decision is logged before this returns."""
         t0 = self._clock() if received_at is None else received_at
         s = self.settings
         budget_ms = request.budget_ms if request.budget_ms is not None else s.budget_ms
@@ -365,9 +367,11 @@ class DecideService:
             "total_ms": response.timings_ms.total,
         }
 
-    def _count(self, response: DecideResponse, budget_ms: float, t0: float) -> None:
+    def _count(self, response: DecideResponse, budget_ms: float, t0: float,
+               done_at: float | None = None) -> None:
+        """Count one answer; `done_at`: when it was ready to leave (default: now)."""
         m = self.metrics
-        elapsed = self._clock() - t0
+        elapsed = (self._clock() if done_at is None else done_at) - t0
         m.latency.observe(elapsed)
         m.decision(response.action, response.source).inc()
         if response.fallback_reason is not None:
