@@ -165,23 +165,24 @@ def _group(state: np.ndarray, members: np.ndarray, stamps: np.ndarray, poses: np
 def reach_bounds(table: AgentTable, horizon: float) -> tuple[np.ndarray, np.ndarray]:
     """A bounding box (lo, hi: (n_agents, 2)) that holds each agent's box over [0, horizon].
 
-    A kinematic agent going straight stays on the segment to where it ends; a turning one
-    within the distance it travels of where it is; a predicted one within its knots' box,
-    grown by the last segment's extrapolation past the last knot.
+    A kinematic agent going straight stays on the segment along its heading as long as the
+    distance it could travel without braking; a turning one within that distance of where
+    it is; a predicted one within its knots' box, grown by the last segment's extrapolation
+    past the last knot.
     """
     s = table.state
-    reach = 0.5 * np.hypot(s[:, StateIdx.LENGTH], s[:, StateIdx.WIDTH])[:, None]
-    v0, a = s[:, StateIdx.SPEED], s[:, StateIdx.ACCEL]
-    t_eff = np.minimum(horizon, _stop_time(v0, a))
-    arc = (v0 * t_eff + 0.5 * a * t_eff**2)[:, None]  # [m] distance travelled by the end
+    # [m] a bound on the distance travelled: braking is ignored (looser for braking agents,
+    # and half the array operations of stopping them exactly)
+    accel = np.maximum(s[:, StateIdx.ACCEL], 0.0)
+    arc = horizon * (s[:, StateIdx.SPEED] + (0.5 * horizon) * accel)
     xy = s[:, :2]
-    end = xy + arc * np.cos(s[:, StateIdx.HEADING, None] - _QUARTER_TURN)  # (cos, sin)
+    end = xy + arc[:, None] * np.cos(s[:, StateIdx.HEADING, None] - _QUARTER_TURN)  # (cos, sin)
     lo = np.minimum(xy, end)  # straight paths: the segment's two ends bound it
     hi = np.maximum(xy, end)
     turning = s[:, StateIdx.YAW_RATE] != 0.0  # a turning path stays within `arc` of its start
     if np.count_nonzero(turning):
-        lo[turning] = xy[turning] - arc[turning]
-        hi[turning] = xy[turning] + arc[turning]
+        lo[turning] = xy[turning] - arc[turning, None]
+        hi[turning] = xy[turning] + arc[turning, None]
     for group in table.groups:
         knots = group.knots[:, :, :2]  # (m, k, 2)
         extra = max(0.0, horizon - float(group.knot_t[-1]))
@@ -189,6 +190,7 @@ def reach_bounds(table: AgentTable, horizon: float) -> tuple[np.ndarray, np.ndar
         tip = knots[-1] + velocity * extra
         lo[group.members] = np.minimum(knots.min(axis=0), tip)
         hi[group.members] = np.maximum(knots.max(axis=0), tip)
+    reach = 0.5 * np.hypot(s[:, StateIdx.LENGTH], s[:, StateIdx.WIDTH])[:, None]
     lo -= reach
     hi += reach
     return lo, hi

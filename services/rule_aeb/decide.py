@@ -28,12 +28,13 @@ from proto.rule import Reason, RuleDecision
 
 from .agents import pack_agents, rollout_table
 from .config import RuleConfig
-from .ego import rollout_ego
+from .ego import rollout_ego, time_grid
 from .prompt import aeb_prompt
 from .triggers import Triggers, evaluate_triggers, n_offsets, nearby_agents, sweep_ego
 
 __all__ = ["assess", "drivable_area"]
 
+_DEFAULT_CONFIG = RuleConfig()
 _RULE_ORDER = {"collision": 0, "ttc": 1, "drivable_area": 2, "warning_ttc": 3}
 
 
@@ -83,9 +84,9 @@ def _earliest(trig: Triggers, times: np.ndarray, bound: float, rule: str,
 def assess(scene: Scene, config: RuleConfig | None = None) -> RuleDecision:
     """The rule-based AEB decision for one scene (pure: no I/O, no randomness)."""
     start = time.perf_counter()
-    config = (config or RuleConfig()).with_params(scene.params)
+    config = (config or _DEFAULT_CONFIG).with_params(scene.params)
     ego = rollout_ego(scene, config)
-    grid = config.dt * np.arange(config.n_steps + n_offsets(config) + 1)
+    grid = time_grid(config.n_steps + n_offsets(config), config.dt)
     sweep = sweep_ego(ego, config)
     table = pack_agents(scene.agents)
     nearby = nearby_agents(ego, sweep, table, config)  # (m,) indices into scene.agents

@@ -29,7 +29,7 @@ from proto import Scene
 
 from .config import RuleConfig
 
-__all__ = ["EgoRollout", "rollout_ego"]
+__all__ = ["EgoRollout", "rollout_ego", "time_grid"]
 
 @dataclass(frozen=True)
 class EgoRollout:
@@ -142,23 +142,24 @@ def rollout_ego(scene: Scene, config: RuleConfig) -> EgoRollout:
     min_look, look_time = config.min_lookahead, config.lookahead_time
     max_steer, max_accel, max_decel = config.max_steer, config.max_accel, config.max_decel
     two_wb = 2.0 * wheelbase
-    cos, sin, tan, atan2, hypot = math.cos, math.sin, math.tan, math.atan2, math.hypot
+    cos, sin, tan, atan2 = math.cos, math.sin, math.tan, math.atan2
     search = bisect.bisect_right
 
     cos_h, sin_h = cos(heading), sin(heading)
     px, py, ph, pv, pc, ps = [ego.x], [ego.y], [heading], [v], [cos_h], [sin_h]
     max_dsteer = config.max_steer_rate * dt
-    omega = config.speed_gain
+    two_omega, omega2 = 2 * config.speed_gain, config.speed_gain * config.speed_gain
     steer = 0.0
     for k in range(n):
-        a = a_ref[k] + 2 * omega * (v_ref[k] - v) + omega * omega * (s_ref[k] - s)
+        a = a_ref[k] + two_omega * (v_ref[k] - v) + omega2 * (s_ref[k] - s)
         a = max_accel if a > max_accel else -max_decel if a < -max_decel else a
-        if v + a * dt < 0.0:  # stop within the step instead of reversing
+        a_dt = a * dt
+        if v + a_dt < 0.0:  # stop within the step instead of reversing
             ds = v * v / (2 * -a) if a < 0 else 0.0
             v_new = 0.0
         else:
-            ds = v * dt + 0.5 * a * dt * dt
-            v_new = v + a * dt
+            ds = v * dt + 0.5 * a_dt * dt
+            v_new = v + a_dt
         # pure pursuit towards the path point one lookahead ahead, clipped to the lock
         lookahead = v * look_time
         at = s + (lookahead if lookahead > min_look else min_look)
@@ -171,8 +172,8 @@ def rollout_ego(scene: Scene, config: RuleConfig) -> EgoRollout:
             tx = xs[i - 1] + w * (xs[i] - xs[i - 1])
             ty = ys[i - 1] + w * (ys[i] - ys[i - 1])
         dx, dy = tx - x, ty - y
-        dist = hypot(dx, dy)
-        delta = 0.0 if dist < 1e-6 else atan2(two_wb * sin(atan2(dy, dx) - heading), dist)
+        dist2 = dx * dx + dy * dy  # delta = atan(2 L sin(alpha) / dist), alpha the bearing
+        delta = 0.0 if dist2 < 1e-12 else atan2(two_wb * (dy * cos_h - dx * sin_h), dist2)
         delta = max_steer if delta > max_steer else -max_steer if delta < -max_steer else delta
         if k == 0:
             steer = delta  # the ego is taken to be following its plan already
@@ -200,13 +201,13 @@ def rollout_ego(scene: Scene, config: RuleConfig) -> EgoRollout:
         pc.append(cos_h)
         ps.append(sin_h)
     rows = np.array((px, py, ph, pc, ps, pv)).T  # (n + 1, 6), one conversion for all
-    return EgoRollout(poses=rows[:, :3], speeds=rows[:, 5], times=_times(n, dt),
+    return EgoRollout(poses=rows[:, :3], speeds=rows[:, 5], times=time_grid(n, dt),
                       length=ego.length, width=ego.width, direction=rows[:, 3:5],
                       box=(min(px), min(py), max(px), max(py)))
 
 
 @functools.lru_cache(maxsize=64)
-def _times(n: int, dt: float) -> np.ndarray:
+def time_grid(n: int, dt: float) -> np.ndarray:
     """t = 0, dt, ..., n dt, read-only and shared."""
     times = np.arange(n + 1) * dt
     times.flags.writeable = False

@@ -58,10 +58,10 @@ def n_offsets(config: RuleConfig) -> int:
 
 def _from_behind(ego_pose: np.ndarray, agent_xy: np.ndarray, rear_angle: float) -> np.ndarray:
     """True for agents whose centre now lies beyond `rear_angle` [rad] of the ego's heading."""
-    d = agent_xy - ego_pose[:2]
-    bearing = np.arctan2(d[:, 1], d[:, 0]) - ego_pose[PoseIdx.HEADING]
-    bearing = (bearing + np.pi) % (2 * np.pi) - np.pi
-    return np.abs(bearing) > rear_angle
+    heading = ego_pose[PoseIdx.HEADING]
+    gap = (agent_xy[:, 0] - ego_pose[PoseIdx.X]) + 1j * (agent_xy[:, 1] - ego_pose[PoseIdx.Y])
+    seen = gap * complex(math.cos(heading), -math.sin(heading))  # in the ego's frame
+    return np.abs(np.arctan2(seen.imag, seen.real)) > rear_angle
 
 
 def _refine(ego: EgoRollout, agents: AgentRollout, agent_idcs: np.ndarray, step: int
