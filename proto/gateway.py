@@ -14,6 +14,24 @@ from .rule import RuleDecision
 from .scene import Scene
 
 IMAGE_SIGNATURES = (b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff")  # PNG, JPEG
+_BASE64_ALPHABET = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/"
+
+
+def image_head(value: str) -> bytes:
+    """The first 9 bytes of a canonical base64 string (length a multiple of 4, at most two
+    `=` at the end, nothing outside the alphabet), which is checked whole; ValueError else.
+
+    Why not decode it all: a 40 kB frame took ~100 us to decode only to read its signature
+    (measured in the gateway); checking the alphabet is one C pass over the bytes.
+    """
+    try:
+        raw = value.encode("ascii")
+    except UnicodeEncodeError:
+        raise ValueError("frame is not base64: not ASCII") from None
+    body = raw.rstrip(b"=")
+    if len(raw) % 4 or len(raw) - len(body) > 2 or body.translate(None, _BASE64_ALPHABET):
+        raise ValueError("frame is not base64: characters outside the alphabet or bad padding")
+    return binascii.a2b_base64(raw[:12], strict_mode=True)
 
 __all__ = ["DecideRequest", "DecideResponse", "DecideTimings", "FallbackReason", "Source"]
 
@@ -49,11 +67,7 @@ class DecideRequest(StrictModel):
             raise ValueError(f"frame has {len(value)} base64 characters, at most "
                              f"{limits.max_frame_bytes} allowed")
         # the gateway keeps frames for later MLLM windows: refuse what the MLLM would refuse
-        try:
-            head = binascii.a2b_base64(value, strict_mode=True)[:8]
-        except binascii.Error as exc:
-            raise ValueError(f"frame is not base64: {exc}") from None
-        if not head.startswith(IMAGE_SIGNATURES):
+        if not image_head(value).startswith(IMAGE_SIGNATURES):
             raise ValueError("frame is neither a PNG nor a JPEG image")
         return value
 

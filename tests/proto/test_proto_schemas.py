@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pydantic import ValidationError
 
 from proto import DecideRequest, InferRequest, Limits, Scene
@@ -94,3 +96,20 @@ def test_gateway_frames_must_be_base64_png_or_jpeg() -> None:
             DecideRequest.model_validate({"stream_id": "s", "timestamp": 0.0, "scene": BASE,
                                           "frame": frame})
         assert info.value.errors()[0]["loc"] == ("frame",)
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.binary(max_size=64), st.text(alphabet="AB+/=a9-_ \n\u00e9", max_size=24))
+def test_frame_base64_check_accepts_encodings_and_nothing_binascii_refuses(
+        data: bytes, text: str) -> None:
+    import base64
+    import binascii
+
+    from proto.gateway import image_head
+
+    assert image_head(base64.b64encode(data).decode()) == data[:9]
+    try:
+        head = image_head(text)
+    except ValueError:
+        return
+    assert head == binascii.a2b_base64(text, strict_mode=True)[:9]
