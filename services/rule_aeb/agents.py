@@ -16,14 +16,14 @@ from __future__ import annotations
 import functools
 import itertools
 import operator
-import struct
-from collections.abc import Iterable
 from dataclasses import dataclass
 from enum import IntEnum
 
 import numpy as np
 
 from proto import Agent, PredictedPose
+
+from .arrays import floats
 
 __all__ = ["AgentRollout", "AgentTable", "pack_agents", "reach_bounds", "rollout_agents",
            "rollout_table"]
@@ -90,7 +90,7 @@ def pack_agents(agents: list[Agent]) -> AgentTable:
     """The agents as arrays (reading the models is per agent by necessity; nothing after)."""
     n = len(agents)
     fields = list(map(vars, agents))
-    state = _floats(_chain(map(_STATE, fields)), 8 * n).reshape(n, 8)
+    state = floats(_chain(map(_STATE, fields)), 8 * n).reshape(n, 8)
     predictions = list(map(_PREDICTION, fields))
     if predictions.count(None) == n:
         return AgentTable(state, *_no_predictions(n))
@@ -106,17 +106,6 @@ def pack_agents(agents: list[Agent]) -> AgentTable:
     return AgentTable(state, predicted, groups, group_of, row_of)
 
 
-def _floats(values: Iterable[float], count: int) -> np.ndarray:
-    """`count` Python floats -> a read-only array. `struct` converts them at half the cost
-    of `np.fromiter` here (measured)."""
-    return np.frombuffer(_packer(count).pack(*values))
-
-
-@functools.lru_cache(maxsize=64)
-def _packer(count: int) -> struct.Struct:
-    return struct.Struct(f"{count}d")
-
-
 @functools.lru_cache(maxsize=64)
 def _no_predictions(n: int) -> tuple[np.ndarray, tuple[()], np.ndarray, np.ndarray]:
     """predicted, groups, group_of, row_of of a table without predictions (read-only)."""
@@ -130,7 +119,7 @@ def _prediction_groups(state: np.ndarray, members: list[int], predictions: list[
                        ) -> tuple[PredictionGroup, ...]:
     """The predicted agents grouped by their time stamps, all poses read in one pass."""
     counts = list(map(len, predictions))
-    flat = _floats(_chain(map(dict.values, map(vars, _chain(predictions)))),
+    flat = floats(_chain(map(dict.values, map(vars, _chain(predictions)))),
                    4 * sum(counts)).reshape(-1, 4)  # (total, 4) t, x, y, heading
     if min(counts) == max(counts):
         rows = flat.reshape(len(members), counts[0], 4)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import bisect
 import functools
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -27,6 +28,7 @@ import numpy as np
 
 from proto import Scene
 
+from .arrays import floats
 from .config import RuleConfig
 
 __all__ = ["EgoRollout", "rollout_ego", "time_grid"]
@@ -146,7 +148,7 @@ def rollout_ego(scene: Scene, config: RuleConfig) -> EgoRollout:
     search = bisect.bisect_right
 
     cos_h, sin_h = cos(heading), sin(heading)
-    px, py, ph, pv, pc, ps = [ego.x], [ego.y], [heading], [v], [cos_h], [sin_h]
+    rows = [(ego.x, ego.y, heading, cos_h, sin_h, v)]
     max_dsteer = config.max_steer_rate * dt
     two_omega, omega2 = 2 * config.speed_gain, config.speed_gain * config.speed_gain
     steer = 0.0
@@ -194,16 +196,12 @@ def rollout_ego(scene: Scene, config: RuleConfig) -> EgoRollout:
         heading, cos_h, sin_h = heading_new, cos_new, sin_new
         s += ds
         v = v_new
-        px.append(x + half_wb * cos_h)
-        py.append(y + half_wb * sin_h)
-        ph.append(heading)
-        pv.append(v)
-        pc.append(cos_h)
-        ps.append(sin_h)
-    rows = np.array((px, py, ph, pc, ps, pv)).T  # (n + 1, 6), one conversion for all
-    return EgoRollout(poses=rows[:, :3], speeds=rows[:, 5], times=time_grid(n, dt),
-                      length=ego.length, width=ego.width, direction=rows[:, 3:5],
-                      box=(min(px), min(py), max(px), max(py)))
+        rows.append((x + half_wb * cos_h, y + half_wb * sin_h, heading, cos_h, sin_h, v))
+    xs_c, ys_c = [r[0] for r in rows], [r[1] for r in rows]
+    table = floats(itertools.chain.from_iterable(rows), 6 * (n + 1)).reshape(n + 1, 6)
+    return EgoRollout(poses=table[:, :3], speeds=table[:, 5], times=time_grid(n, dt),
+                      length=ego.length, width=ego.width, direction=table[:, 3:5],
+                      box=(min(xs_c), min(ys_c), max(xs_c), max(ys_c)))
 
 
 @functools.lru_cache(maxsize=64)

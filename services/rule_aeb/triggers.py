@@ -146,8 +146,9 @@ def sweep_ego(ego: EgoRollout, config: RuleConfig) -> EgoSweep:
     x_min, y_min, x_max, y_max = ego.box
     lo = np.minimum.reduce(ends, axis=0)
     hi = np.maximum.reduce(ends, axis=0)
-    centre = (xy[:, 0] + 1j * xy[:, 1])[:, None, None]
-    frame = (ego.direction[:, 0] - 1j * ego.direction[:, 1])[:, None, None]
+    # rows of the ego's table hold x, y and cos, sin side by side: complex views of them
+    centre = xy.view(np.complex128)[:, :, None]
+    frame = ego.direction.view(np.complex128).conj()[:, :, None]
     return EgoSweep(advance, valid, offsets, later, step_of, offset_of, centre, frame,
                     np.minimum(lo, (x_min, y_min)), np.maximum(hi, (x_max, y_max)))
 
