@@ -37,7 +37,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from proto import Action, InferResponse, RuleDecision, Source
 
 __all__ = ["SEVERITY", "ArbitrationConfig", "Final", "Verdict", "arbitrate", "is_fresh",
-           "rule_signal"]
+           "mllm_due", "rule_signal"]
 
 SEVERITY: dict[Action, int] = {Action.NORMAL: 0, Action.EARLY_WARNING: 1,
                                Action.EMERGENCY_BRAKING: 2}
@@ -96,6 +96,19 @@ class Final:
     source: Source
     reason: str
     verdict_fresh: bool  # a verdict was given and fresh (it decided, or the rule overrode it)
+
+
+CLOCK_SLACK_S = 1e-9  # [s] stream clocks summed from float steps land a hair short
+
+
+def mllm_due(action: Action, last_call: float | None, timestamp: float,
+             interval_s: float) -> bool:
+    """When to ask the MLLM (the gateway's policy; the simulator's in-process dual decider
+    uses the same): whenever the rules see a hazard, and otherwise once `interval_s` (stream
+    clock) has passed since the stream's last call, so hazards the rules cannot see are
+    still looked at."""
+    return (action != Action.NORMAL or last_call is None
+            or timestamp - last_call >= interval_s - CLOCK_SLACK_S)
 
 
 def is_fresh(age_s: float, config: ArbitrationConfig) -> bool:

@@ -48,7 +48,7 @@ from proto import (
     Scene,
 )
 
-from .arbitration import Verdict, arbitrate, is_fresh
+from .arbitration import Verdict, arbitrate, is_fresh, mllm_due
 from .breaker import CircuitBreaker
 from .clients import LocalRuleClient, MllmClient, RuleClient, UpstreamError
 from .config import GatewaySettings
@@ -228,9 +228,7 @@ class DecideService:
         return decision, (self._clock() - t) * 1e3, FallbackReason.RULE_SERVICE_UNAVAILABLE
 
     def _wanted(self, state: StreamState, timestamp: float, rule: RuleDecision) -> bool:
-        if rule.action != Action.NORMAL or state.last_call is None:
-            return True
-        return timestamp - state.last_call >= self.settings.mllm_interval_s
+        return mllm_due(rule.action, state.last_call, timestamp, self.settings.mllm_interval_s)
 
     def _fresh(self, verdict: CachedVerdict | None, timestamp: float) -> bool:
         return verdict is not None and is_fresh(timestamp - verdict.window_end,

@@ -1,8 +1,8 @@
 """Rule + MLLM in-process: the gateway's pure arbitration over an in-process MLLM.
 
-The policy mirrors the gateway's (gateway/service.py): the MLLM is asked when the rule's
-action is not normal, or when `mllm_interval_s` (stream clock) has passed since the last
-call; its window is the last `window_frames` frames about `window_span_s` wide, oldest
+When to ask the MLLM is the gateway's own policy (`gateway.arbitration.mllm_due`): when
+the rule's action is not normal, or when `mllm_interval_s` (stream clock) has passed since
+the last call; its window is the last `window_frames` frames about `window_span_s` wide, oldest
 first. In-process the answer is computed synchronously and becomes available
 `mllm_latency_s` later on the *simulated* clock (0: at once), so results do not depend on
 this machine's speed. `mllm_only=True` is the `mllm` configuration: the MLLM decides alone
@@ -78,12 +78,12 @@ class DualDecider:
                  mllm_latency_s: float = 0.0, window_frames: int = 5,
                  window_span_s: float = 1.6, mllm_only: bool = False, rule_config=None,
                  arbitration_config=None) -> None:
-        from gateway.arbitration import ArbitrationConfig, Verdict, arbitrate
+        from gateway.arbitration import ArbitrationConfig, Verdict, arbitrate, mllm_due
         from services.rule_aeb import RuleConfig, assess
         self.name = "mllm" if mllm_only else "dual"
         self._infer = infer
         self._assess, self._rule_cfg = assess, rule_config or RuleConfig()
-        self._arbitrate, self._verdict_cls = arbitrate, Verdict
+        self._arbitrate, self._verdict_cls, self._due = arbitrate, Verdict, mllm_due
         self._arb_cfg = arbitration_config or ArbitrationConfig()
         self.interval, self.latency = mllm_interval_s, mllm_latency_s
         self.window_frames, self.span = window_frames, window_span_s
@@ -119,8 +119,8 @@ class DualDecider:
         if self._pending is not None and t >= self._pending.ready_at - 1e-9:
             self._verdict, self._pending = self._pending, None
         fresh_now = False
-        wanted = (self._last_call is None or t - self._last_call >= self.interval - 1e-9
-                  or (not self.mllm_only and rule.action != proto.Action.NORMAL))
+        wanted = self._due(proto.Action.NORMAL if self.mllm_only else rule.action,
+                           self._last_call, t, self.interval)
         window = self._window()
         mllm_ms = None
         if wanted and self._pending is None and window is not None:

@@ -151,3 +151,15 @@ print("ok")
     done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True,
                           text=True, timeout=60)
     assert done.returncode == 0 and "ok" in done.stdout, done.stdout + done.stderr
+
+
+def test_mllm_is_due_on_hazards_and_every_interval_on_a_float_stream_clock() -> None:
+    from gateway.arbitration import mllm_due
+
+    assert mllm_due(N, None, 0.0, 2.5)  # a stream's first frame
+    assert mllm_due(W, 10.0, 10.05, 2.5) and mllm_due(E, 10.0, 10.05, 2.5)
+    assert not mllm_due(N, 1.0, 3.4, 2.5)
+    clock = 1.0
+    for _ in range(50):  # 50 frames of 0.05 s: 3.4999999999999956, a hair short of 3.5
+        clock += 0.05
+    assert clock < 3.5 and mllm_due(N, 1.0, clock, 2.5)
