@@ -66,8 +66,15 @@ class AgentRollout:
 
     where: np.ndarray  # (n_times, n_agents) complex box centre x + iy
     heading: np.ndarray  # (n_times, n_agents) [rad]
-    length: np.ndarray  # (n_agents,) [m]
-    width: np.ndarray  # (n_agents,) [m]
+    sizes: np.ndarray  # (n_agents, 2) [m] length, width
+
+    @property
+    def length(self) -> np.ndarray:
+        return self.sizes[:, 0]
+
+    @property
+    def width(self) -> np.ndarray:
+        return self.sizes[:, 1]
 
     @property
     def poses(self) -> np.ndarray:
@@ -242,7 +249,7 @@ def rollout_table(table: AgentTable, idcs: np.ndarray, times: np.ndarray) -> Age
             if len(slots):
                 where[:, slots], heading[:, slots] = _interpolate(
                     group.knot_t, group.knots[:, row_of[slots]], times)
-    return AgentRollout(where, heading, state[:, StateIdx.LENGTH], state[:, StateIdx.WIDTH])
+    return AgentRollout(where, heading, state[:, StateIdx.LENGTH:StateIdx.WIDTH + 1])
 
 
 def rollout_agents(agents: list[Agent], times: np.ndarray) -> AgentRollout:

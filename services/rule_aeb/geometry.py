@@ -42,23 +42,30 @@ def box_corners(poses: np.ndarray, length: np.ndarray | float,
     return np.stack([world_x, world_y], axis=-1)
 
 
-def overlap_in_frame(rel: np.ndarray, cos_ab: np.ndarray, sin_ab: np.ndarray,
-                     half_la: float | np.ndarray, half_wa: float | np.ndarray,
-                     half_lb: float | np.ndarray, half_wb: float | np.ndarray) -> np.ndarray:
-    """The separating-axis test in the frame of box A (centred at 0, heading 0): box B's
-    centre at `rel` (complex x + iy), its heading's cos and sin in that frame -> bool.
+def _pairs(z: np.ndarray) -> np.ndarray:
+    """A complex array (...) as its (real, imaginary) pairs (..., 2), a view when it can."""
+    return np.ascontiguousarray(z)[..., None].view(np.float64)
 
-    Touching counts (a 1e-9 m tolerance). Callers that already hold positions in A's
-    frame (the rule's narrow phase) call this directly; `boxes_overlap` gets there first.
+
+def overlap_in_frame(rel: np.ndarray, turn: np.ndarray, half_a: np.ndarray,
+                     half_b: np.ndarray) -> np.ndarray:
+    """The separating-axis test in the frame of box A (centred at 0, heading 0) -> bool (...).
+
+    rel: B's centre in that frame, complex x + iy (...); turn: B's heading in that frame as
+    the unit complex cos + i sin (...); half_a, half_b: half length and half width, (..., 2)
+    or (2,). Each box's axes are tested as one pair: the centre's coordinates along them
+    against the two boxes' extents, |c| and |s| weighting the other box's half sizes.
+    Touching counts (a 1e-9 m tolerance). The rule's narrow phase holds positions in A's
+    frame already and calls this directly; `boxes_overlap` gets there from world poses.
     """
-    px, py = rel.real, rel.imag
-    ac, as_ = np.abs(cos_ab), np.abs(sin_ab)
     eps = 1e-9
-    sep = np.abs(px) > half_lb * ac + half_wb * as_ + (half_la + eps)  # A's axes
-    sep |= np.abs(py) > half_lb * as_ + half_wb * ac + (half_wa + eps)
-    sep |= np.abs(px * cos_ab + py * sin_ab) > half_la * ac + half_wa * as_ + (half_lb + eps)
-    sep |= np.abs(py * cos_ab - px * sin_ab) > half_la * as_ + half_wa * ac + (half_wb + eps)
-    return ~sep  # B's axes: the last two
+    weights = np.abs(_pairs(turn))  # |cos|, |sin|
+    swapped = weights[..., ::-1]
+    reach_b = weights * half_b[..., :1] + swapped * half_b[..., 1:]  # B along A's axes
+    reach_a = weights * half_a[..., :1] + swapped * half_a[..., 1:]  # A along B's axes
+    sep = np.abs(_pairs(rel)) > reach_b + (half_a + eps)
+    sep |= np.abs(_pairs(rel * turn.conj())) > reach_a + (half_b + eps)
+    return ~(sep[..., 0] | sep[..., 1])
 
 
 def boxes_overlap(poses_a: np.ndarray, length_a: np.ndarray | float, width_a: np.ndarray | float,
@@ -68,7 +75,6 @@ def boxes_overlap(poses_a: np.ndarray, length_a: np.ndarray | float, width_a: np
     ha, hb = poses_a[..., PoseIdx.HEADING], poses_b[..., PoseIdx.HEADING]
     gap = (poses_b[..., PoseIdx.X] - poses_a[..., PoseIdx.X]) \
         + 1j * (poses_b[..., PoseIdx.Y] - poses_a[..., PoseIdx.Y])
-    turn = hb - ha
-    return overlap_in_frame(gap * np.exp(-1j * ha), np.cos(turn), np.sin(turn),
-                            0.5 * np.asarray(length_a), 0.5 * np.asarray(width_a),
-                            0.5 * np.asarray(length_b), 0.5 * np.asarray(width_b))
+    half_a = 0.5 * np.stack(np.broadcast_arrays(length_a, width_a), axis=-1)
+    half_b = 0.5 * np.stack(np.broadcast_arrays(length_b, width_b), axis=-1)
+    return overlap_in_frame(gap * np.exp(-1j * ha), np.exp(1j * (hb - ha)), half_a, half_b)

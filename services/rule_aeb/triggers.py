@@ -113,8 +113,10 @@ class EgoSweep:
     later: np.ndarray  # (n_steps, n_off + 1) index of time t + d on the agents' grid
     step_of: np.ndarray  # (n_steps * (n_off + 1),) the step k of a flat (k, j) index
     offset_of: np.ndarray  # (n_steps * (n_off + 1),) the offset index j of it
-    centre: np.ndarray  # (n_steps, 1, 1) complex x + iy of the step's pose
     frame: np.ndarray  # (n_steps, 1, 1) complex exp(-i heading): world -> step frame
+    shift: np.ndarray  # (n_steps, n_off + 1, 1) complex: the projected centre, turned
+    half_size: np.ndarray  # (2,) [m] the ego's half length and half width
+    radius: float  # [m] the ego's bounding circle
     lo: np.ndarray  # (2,) bounding box of all valid projected centres
     hi: np.ndarray  # (2,)
 
@@ -146,10 +148,13 @@ def sweep_ego(ego: EgoRollout, config: RuleConfig) -> EgoSweep:
     x_min, y_min, x_max, y_max = ego.box
     lo = np.minimum.reduce(ends, axis=0)
     hi = np.maximum.reduce(ends, axis=0)
-    # rows of the ego's table hold x, y and cos, sin side by side: complex views of them
-    centre = xy.view(np.complex128)[:, :, None]
-    frame = ego.direction.view(np.complex128).conj()[:, :, None]
-    return EgoSweep(advance, valid, offsets, later, step_of, offset_of, centre, frame,
+    # rows of the ego's table hold x, y and cos, sin side by side: complex views of them;
+    # a world point w is at w * frame - shift in the frame of step k projected by offset j
+    frame = ego.direction.view(np.complex128).conj()  # (n_steps, 1)
+    shift = xy.view(np.complex128) * frame + advance
+    return EgoSweep(advance, valid, offsets, later, step_of, offset_of, frame[:, :, None],
+                    shift[:, :, None], np.array((0.5 * ego.length, 0.5 * ego.width)),
+                    0.5 * math.hypot(ego.length, ego.width),
                     np.minimum(lo, (x_min, y_min)), np.maximum(hi, (x_max, y_max)))
 
 
@@ -198,18 +203,18 @@ def evaluate_triggers(ego: EgoRollout, sweep: EgoSweep, agents: AgentRollout,
     off_area = _off_area(ego, area)
     if n_agents == 0:
         return Triggers(*_no_hits(n_agents, n_steps), off_area, hit=False)
-    rel = (agents.where[sweep.later] - sweep.centre) * sweep.frame - sweep.advance[:, :, None]
-    # rel: (n_steps, n_off1, n_agents), the agent's centre in the projected ego's frame
-    half_l, half_w = 0.5 * agents.length, 0.5 * agents.width
-    reach = 0.5 * math.hypot(ego.length, ego.width) + np.hypot(half_l, half_w)
+    # the agent's centre in the projected ego's frame, (n_steps, n_off1, n_agents)
+    rel = agents.where[sweep.later] * sweep.frame - sweep.shift
+    half_sizes = 0.5 * agents.sizes  # (n_agents, 2) half length, half width
+    reach = np.hypot(half_sizes[:, 0], half_sizes[:, 1]) + sweep.radius  # bounding circles
     pairs = np.flatnonzero((np.abs(rel) <= reach) & sweep.valid[:, :, None])
     if len(pairs) == 0:
         return Triggers(*_no_hits(n_agents, n_steps), off_area, hit=False)
     kj, ai = np.divmod(pairs, n_agents)
     ki, ji = sweep.step_of[kj], sweep.offset_of[kj]
     turn = agents.heading[ki + ji, ai] - ego.poses[ki, 2]  # the agent's heading, that frame
-    hit = overlap_in_frame(rel.ravel()[pairs], np.cos(turn), np.sin(turn), 0.5 * ego.length,
-                           0.5 * ego.width, half_l[ai], half_w[ai])
+    hit = overlap_in_frame(rel.ravel()[pairs], np.exp(1j * turn), sweep.half_size,
+                           half_sizes[ai])
     if not np.count_nonzero(hit):
         return Triggers(*_no_hits(n_agents, n_steps), off_area, hit=False)
     collision = np.zeros((n_agents, n_steps), dtype=bool)
