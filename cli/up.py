@@ -23,13 +23,19 @@ import urllib.error
 import urllib.request
 from pathlib import Path
 
-__all__ = ["CURL_BODY", "add_arguments", "run"]
+__all__ = ["CURL_BODY", "UNTRAINED_MLLM_FLOOR_S", "add_arguments", "run"]
 
 PLAN = [{"t": 0.5 * i, "x": 5.0 * i, "y": 0.0} for i in range(1, 7)]
 CURL_BODY = {"stream_id": "car-1", "timestamp": 0.0, "budget_ms": 50, "scene": {
     "ego": {"speed": 10.0}, "plan": PLAN,
     "agents": [{"id": "veh-7", "category": "vehicle", "x": 15.0, "y": 0.0, "heading": 0.0,
                 "length": 4.5, "width": 1.8, "attributes": {"color": "black"}}]}}
+
+
+# [s] the gateway's safety floor while the embedded tiny MLLM (untrained) serves: the rule's
+# emergency_time, so its verdicts may escalate but never lower a rule emergency brake
+UNTRAINED_MLLM_FLOOR_S = 2.0
+FLOOR_ENV = "DUAL_AEB_GATEWAY_HARD_BRAKE_FLOOR_S"
 
 
 class _Stop(Exception):
@@ -68,8 +74,16 @@ def _children(args: argparse.Namespace) -> list[tuple[str, str, list[str]]]:
     out.append(("gateway", url % args.gateway_port,
                 [*serve, "gateway", "--host", args.host, "--port", str(args.gateway_port),
                  "--rule-url", url % args.rule_port, "--mllm-url", mllm_url,
-                 "--log-path", str(args.log_path)]))
+                 "--log-path", str(args.log_path), *_untrained_floor(args)]))
     return out
+
+
+def _untrained_floor(args: argparse.Namespace) -> list[str]:
+    """The gateway's floor flag when the embedded (untrained) model serves and the user set
+    none: its random verdicts must not cancel a rule emergency brake."""
+    if args.no_mllm or args.model is not None or FLOOR_ENV in os.environ:
+        return []
+    return ["--hard-brake-floor-s", str(UNTRAINED_MLLM_FLOOR_S)]
 
 
 def _child_setup() -> None:  # pragma: no cover - runs in the child between fork and exec
@@ -125,6 +139,10 @@ def run(args: argparse.Namespace) -> int:
         for name, url, _ in urls:
             print(f"dual-aeb up: {name:8s} {url}  (docs {url}/docs)")
         print(f"dual-aeb up: decision log {args.log_path}")
+        if _untrained_floor(args):
+            print(f"dual-aeb up: the embedded MLLM is untrained, so the gateway's safety floor "
+                  f"is {UNTRAINED_MLLM_FLOOR_S} s (it may escalate, never lower a rule "
+                  f"emergency brake); set {FLOOR_ENV} to choose")
         print("try:\n  curl -s -X POST " + gateway + "/v1/decide -H 'content-type: "
               "application/json' -d '" + json.dumps(CURL_BODY, separators=(",", ":")) + "'")
         print("dual-aeb up: Ctrl-C stops all three", flush=True)

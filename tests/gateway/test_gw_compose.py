@@ -71,7 +71,7 @@ def test_configuration_by_environment_is_valid(services: dict,
     assert services["gateway"]["depends_on"]["rule"]["condition"] == "service_healthy"
     for key, value in env.items():
         monkeypatch.setenv(key, str(value).replace("${DUAL_AEB_GATEWAY_BUDGET_MS:-50}", "50")
-                           .replace("${DUAL_AEB_GATEWAY_HARD_BRAKE_FLOOR_S:-1.0}", "1.0"))
+                           .replace("${DUAL_AEB_GATEWAY_HARD_BRAKE_FLOOR_S:-2.0}", "2.0"))
     settings = GatewaySettings()  # every variable names a field, every value parses
     assert (settings.host, settings.port, settings.rule_url) == ("0.0.0.0", 8100,
                                                                  "http://rule:8101")

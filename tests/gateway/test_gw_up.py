@@ -97,3 +97,25 @@ def test_up_stops_the_rest_when_a_child_dies(tmp_path: Path) -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_up_keeps_the_untrained_embedded_mllm_from_lowering_emergency_brakes(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    import argparse
+
+    from cli import up
+
+    parser = argparse.ArgumentParser()
+    up.add_arguments(parser)
+
+    def gateway_command(*argv: str) -> list[str]:
+        return dict((name, cmd) for name, _, cmd in up._children(parser.parse_args(argv)))[
+            "gateway"]
+
+    monkeypatch.delenv(up.FLOOR_ENV, raising=False)
+    command = gateway_command()
+    assert command[command.index("--hard-brake-floor-s") + 1] == str(up.UNTRAINED_MLLM_FLOOR_S)
+    assert "--hard-brake-floor-s" not in gateway_command("--model", "/some/checkpoint")
+    assert "--hard-brake-floor-s" not in gateway_command("--no-mllm")
+    monkeypatch.setenv(up.FLOOR_ENV, "0.5")  # the user's choice wins
+    assert "--hard-brake-floor-s" not in gateway_command()
