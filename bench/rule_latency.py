@@ -1,12 +1,14 @@
 """Rule-AEB latency: core compute time and loopback HTTP round trip by number of agents.
 
-    python -m bench.rule_latency [--agents 0 10 50 100 200] [--repeats 2000] [--http-repeats 1000]
+    python -m bench.rule_latency [--agents 0 10 50 100 200] [--repeats 2000] [--rounds 5]
+                                 [--http-repeats 1000]
 
 Compute is `assess(scene)` on an already-validated scene (rollout, triggers, decision,
 prompt). The round trip is a keep-alive `http.client` connection POSTing the scene's JSON to a live
 `dual-aeb serve rule` process on 127.0.0.1, one request at a time: parsing, validation,
 compute and serialisation included. Scenes: `bench.scenes.road_scene` (15 steps of 0.2 s),
-half of the agents with a 6-point prediction; one column repeats compute with none.
+half of the agents with a 6-point prediction; one column repeats compute with none. The two
+compute scenes alternate in rounds; a p50 is the median of the rounds' p50s.
 """
 
 from __future__ import annotations
@@ -18,12 +20,14 @@ import http.client
 import os
 import platform
 import time
+from dataclasses import dataclass
 from urllib.parse import urlsplit
 
 import numpy as np
 
 from bench.live import serve
 from bench.scenes import road_scene
+from proto import Scene
 from services.rule_aeb import assess
 
 
@@ -44,9 +48,14 @@ def percentiles(samples: list[float]) -> tuple[float, float]:
 
 
 def time_compute(n_agents: int, repeats: int, predictions: bool = True) -> tuple[float, float]:
+    """p50 and p99 [ms] of `repeats` back-to-back assessments of one scene."""
     scene = road_scene(n_agents, predictions=predictions)
     for _ in range(50):
         assess(scene)
+    return percentiles(_samples(scene, repeats))
+
+
+def _samples(scene: Scene, repeats: int) -> list[float]:
     samples = []
     gc.disable()
     try:
@@ -56,7 +65,34 @@ def time_compute(n_agents: int, repeats: int, predictions: bool = True) -> tuple
             samples.append(time.perf_counter() - start)
     finally:
         gc.enable()
-    return percentiles(samples)
+    return samples
+
+
+@dataclass(frozen=True)
+class ComputeTiming:
+    p50: float  # [ms] median over the rounds of each round's p50
+    p50_range: tuple[float, float]  # [ms] the rounds' lowest and highest p50
+    p99: float  # [ms] over all samples
+
+
+def time_compute_rounds(n_agents: int, repeats: int, rounds: int = 5
+                        ) -> dict[bool, ComputeTiming]:
+    """Compute timings with and without predictions (keyed by that), measured in `rounds`
+    rounds that alternate the two scenes, so that both see the same moments of this shared
+    VM and one burst of noise moves one round, not the result."""
+    scenes = {p: road_scene(n_agents, predictions=p) for p in (True, False)}
+    for scene in scenes.values():
+        for _ in range(50):
+            assess(scene)
+    pooled: dict[bool, list[float]] = {p: [] for p in scenes}
+    medians: dict[bool, list[float]] = {p: [] for p in scenes}
+    for _ in range(rounds):
+        for p, scene in scenes.items():
+            samples = _samples(scene, max(1, repeats // rounds))
+            pooled[p] += samples
+            medians[p].append(float(np.median(samples)) * 1e3)
+    return {p: ComputeTiming(float(np.median(medians[p])), (min(medians[p]), max(medians[p])),
+                             percentiles(pooled[p])[1]) for p in scenes}
 
 
 def time_http(url: str, n_agents: int, repeats: int) -> tuple[float, float]:
@@ -91,7 +127,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--agents", type=int, nargs="+", default=[0, 10, 50, 100, 200])
-    parser.add_argument("--repeats", type=int, default=2000)
+    parser.add_argument("--repeats", type=int, default=2000, help="per scene, over all rounds")
+    parser.add_argument("--rounds", type=int, default=5,
+                        help="rounds alternating the scenes with and without predictions")
     parser.add_argument("--http-repeats", type=int, default=1000)
     parser.add_argument("--url", default=None, help="a running rule service (default: start one)")
     args = parser.parse_args(argv)
@@ -99,17 +137,19 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     with contextlib.nullcontext(args.url) if args.url else serve("rule") as url:
         for n in args.agents:
-            c50, c99 = time_compute(n, args.repeats)
-            k50, _ = time_compute(n, args.repeats, predictions=False)
+            compute = time_compute_rounds(n, args.repeats, args.rounds)
             h50, h99 = time_http(url, n, args.http_repeats)
-            rows.append((n, c50, c99, k50, h50, h99))
-    print(f"Rule AEB latency; {machine()}; 15 steps of 0.2 s; road_scene(seed 0)")
+            rows.append((n, compute[True], compute[False], h50, h99))
+    print(f"Rule AEB latency; {machine()}; load average {os.getloadavg()[0]:.1f}; 15 steps of "
+          f"0.2 s; road_scene(seed 0); compute p50: median over {args.rounds} rounds [range]")
     print()
     print("| agents | compute p50 (ms) | compute p99 (ms) | compute p50, no predictions (ms) "
           "| HTTP p50 (ms) | HTTP p99 (ms) |")
     print("|---:|---:|---:|---:|---:|---:|")
-    for n, c50, c99, k50, h50, h99 in rows:
-        print(f"| {n} | {c50:.3f} | {c99:.3f} | {k50:.3f} | {h50:.3f} | {h99:.3f} |")
+    for n, pred, kin, h50, h99 in rows:
+        print(f"| {n} | {pred.p50:.3f} [{pred.p50_range[0]:.3f}, {pred.p50_range[1]:.3f}] "
+              f"| {pred.p99:.3f} | {kin.p50:.3f} [{kin.p50_range[0]:.3f}, "
+              f"{kin.p50_range[1]:.3f}] | {h50:.3f} | {h99:.3f} |")
     return 0
 
 
