@@ -3,11 +3,11 @@
 Poses are arrays whose last axis is indexed by `PoseIdx` (x, y, heading); a box adds a
 length and a width. Two boxes overlap (touching counts) exactly when no separating axis
 exists among their four edge normals (the separating axis theorem), tested in the frame of
-the first box (`overlap_in_frame`). The test runs in numpy on poses directly: measured on
-the reference machine, shapely needs 1.6 us to build a box polygon and 3.6 us per
-`intersects`, so the 113 candidate pairs of a 100-agent scene alone took 0.76 ms, beyond
-the whole 0.3 ms budget. Shapely does the arbitrary polygons (the
-drivable area), and the tests check this function against `shapely.intersects`.
+the first box (`overlap_in_frame`, on positions as complex numbers x + iy). It runs in
+numpy on whole batches: measured on the reference machine, shapely needs 1.6 us to build a
+box polygon and 3.6 us per `intersects`, so the 113 candidate pairs of a 100-agent scene
+alone took 0.76 ms, beyond the whole 0.3 ms budget. Shapely does the arbitrary polygons
+(the drivable area), and the tests check this function against `shapely.intersects`.
 """
 
 from __future__ import annotations

@@ -39,6 +39,7 @@ __all__ = ["EgoSweep", "Triggers", "evaluate_triggers", "n_offsets", "nearby_age
            "sweep_ego"]
 
 _REFINE_SAMPLES = 16  # contact time resolution within a step: dt / 16
+TOUCH = 1e-8  # [m] slack of the pre-filters, above the separating-axis test's 1e-9 tolerance
 
 
 @dataclass(frozen=True)
@@ -57,11 +58,16 @@ def n_offsets(config: RuleConfig) -> int:
 
 
 def _from_behind(ego_pose: np.ndarray, agent_xy: np.ndarray, rear_angle: float) -> np.ndarray:
-    """True for agents whose centre now lies beyond `rear_angle` [rad] of the ego's heading."""
+    """True for agents whose centre now lies beyond `rear_angle` [rad] of the ego's heading.
+
+    An agent centred on the ego's centre has no bearing and is never "behind": it is a
+    contact now (without the guard, the signed zeros of the rotated gap gave it a bearing
+    of pi for some headings).
+    """
     heading = ego_pose[PoseIdx.HEADING]
     gap = (agent_xy[:, 0] - ego_pose[PoseIdx.X]) + 1j * (agent_xy[:, 1] - ego_pose[PoseIdx.Y])
     seen = gap * complex(math.cos(heading), -math.sin(heading))  # in the ego's frame
-    return np.abs(np.arctan2(seen.imag, seen.real)) > rear_angle
+    return (np.abs(np.arctan2(seen.imag, seen.real)) > rear_angle) & (gap != 0)
 
 
 def _refine(ego: EgoRollout, agents: AgentRollout, agent_idcs: np.ndarray, step: int
@@ -71,7 +77,8 @@ def _refine(ego: EgoRollout, agents: AgentRollout, agent_idcs: np.ndarray, step:
     frac = np.arange(1, _REFINE_SAMPLES + 1) / _REFINE_SAMPLES  # (r,)
     e0, e1 = ego.poses[step - 1], ego.poses[step]
     e_sub = e0 + frac[:, None] * (e1 - e0)  # (r, 3)
-    a0, a1 = agents.poses[agent_idcs, step - 1], agents.poses[agent_idcs, step]  # (m, 3)
+    poses = agents.poses[agent_idcs]  # (m, n_times, 3)
+    a0, a1 = poses[:, step - 1], poses[:, step]
     a_sub = a0[:, None] + frac[None, :, None] * (a1 - a0)[:, None]  # (m, r, 3)
     hit = boxes_overlap(e_sub[None], ego.length, ego.width, a_sub,
                         agents.length[agent_idcs, None], agents.width[agent_idcs, None])
@@ -107,7 +114,6 @@ class EgoSweep:
     the step's own pose), as distances along its heading. Built once per assessment, shared
     by both phases."""
 
-    advance: np.ndarray  # (n_steps, n_off + 1) [m] how far the projection has gone
     valid: np.ndarray  # (n_steps, n_off + 1) bool: offsets j >= 1 only while moving
     offsets: np.ndarray  # (n_off + 1,) [s]
     later: np.ndarray  # (n_steps, n_off + 1) index of time t + d on the agents' grid
@@ -152,7 +158,7 @@ def sweep_ego(ego: EgoRollout, config: RuleConfig) -> EgoSweep:
     # a world point w is at w * frame - shift in the frame of step k projected by offset j
     frame = ego.direction.view(np.complex128).conj()  # (n_steps, 1)
     shift = xy.view(np.complex128) * frame + advance
-    return EgoSweep(advance, valid, offsets, later, step_of, offset_of, frame[:, :, None],
+    return EgoSweep(valid, offsets, later, step_of, offset_of, frame[:, :, None],
                     shift[:, :, None], np.array((0.5 * ego.length, 0.5 * ego.width)),
                     0.5 * math.hypot(ego.length, ego.width),
                     np.minimum(lo, (x_min, y_min)), np.maximum(hi, (x_max, y_max)))
@@ -168,9 +174,9 @@ def nearby_agents(ego: EgoRollout, sweep: EgoSweep, table: AgentTable,
     """
     if len(table.state) == 0:
         return np.zeros(0, dtype=int)
-    ego_radius = 0.5 * math.hypot(ego.length, ego.width)
+    margin = sweep.radius + TOUCH  # touching counts: keep exact contacts out of rounding
     a_lo, a_hi = reach_bounds(table, float(ego.times[-1] + sweep.offsets[-1]))
-    near = (a_lo <= sweep.hi + ego_radius) & (a_hi >= sweep.lo - ego_radius)  # (n, 2)
+    near = (a_lo <= sweep.hi + margin) & (a_hi >= sweep.lo - margin)  # (n, 2)
     idcs = np.flatnonzero(near[:, 0] & near[:, 1])
     behind = _from_behind(ego.poses[0], table.state[idcs, :2],
                           math.radians(config.rear_angle_deg))
@@ -206,7 +212,9 @@ def evaluate_triggers(ego: EgoRollout, sweep: EgoSweep, agents: AgentRollout,
     # the agent's centre in the projected ego's frame, (n_steps, n_off1, n_agents)
     rel = agents.where[sweep.later] * sweep.frame - sweep.shift
     half_sizes = 0.5 * agents.sizes  # (n_agents, 2) half length, half width
-    reach = np.hypot(half_sizes[:, 0], half_sizes[:, 1]) + sweep.radius  # bounding circles
+    # bounding circles, grown by the contact tolerance so that boxes touching exactly are
+    # decided by the separating-axis test (which counts them), not by rounding here
+    reach = np.hypot(half_sizes[:, 0], half_sizes[:, 1]) + (sweep.radius + TOUCH)
     pairs = np.flatnonzero((np.abs(rel) <= reach) & sweep.valid[:, :, None])
     if len(pairs) == 0:
         return Triggers(*_no_hits(n_agents, n_steps), off_area, hit=False)

@@ -15,7 +15,7 @@ from rule_scenes import (
     vehicle,
 )
 
-from proto import Action, Agent, RuleParams, Scene
+from proto import Action, Agent, Ego, PlanPoint, RuleParams, Scene
 from services.rule_aeb import RuleConfig, assess
 from services.rule_aeb.ego import rollout_ego
 
@@ -153,6 +153,33 @@ def test_already_overlapping_is_contact_now() -> None:
     decision = assess(scene(5.0, [vehicle("touch", 4.0, 0.0)]))
     assert decision.time_to_collision == 0.0 and decision.action is Action.EMERGENCY_BRAKING
     assert "is expected now" in decision.aeb_prompt
+
+
+@pytest.mark.parametrize("heading", [-2.0, -2.5, 2.7, 3.0, 4.0, 0.0])
+def test_an_agent_centred_on_the_ego_is_contact_now_whatever_the_heading(heading: float) -> None:
+    # no bearing at all: never "from behind" (signed zeros once made it pi for some headings)
+    c, s = math.cos(heading), math.sin(heading)
+    plan = [PlanPoint(t=0.5 * k, x=5.0 * k * c, y=5.0 * k * s) for k in range(1, 7)]
+    sc = Scene(ego=Ego(heading=heading, speed=10.0, length=4.9, width=1.9), plan=plan,
+               agents=[Agent(id="on-top", category="vehicle", x=0.0, y=0.0, heading=heading,
+                             speed=10.0, length=4.0, width=1.8)])
+    decision = assess(sc)
+    assert decision.action is Action.EMERGENCY_BRAKING and decision.reason.rule == "collision"
+    assert decision.time_to_collision == 0.0 and decision.critical_agent_id == "on-top"
+
+
+@pytest.mark.parametrize("heading", [0.7722141235584434, 0.3, 1.9, -2.2, 3.1])
+def test_boxes_touching_corner_to_corner_are_a_collision(heading: float) -> None:
+    # two 4 x 3 boxes, the agent's centre at (4, 3) in the ego's frame: one corner in common
+    c, s = math.cos(heading), math.sin(heading)
+    x0, y0 = 48.35739785214588, 59.03871311313932
+    agent = Agent(id="corner", category="static", x=x0 + 4 * c - 3 * s, y=y0 + 4 * s + 3 * c,
+                  heading=heading, length=4.0, width=3.0)
+    sc = Scene(ego=Ego(x=x0, y=y0, heading=heading, speed=0.0, length=4.0, width=3.0,
+                       wheelbase=2.0), plan=[PlanPoint(t=0.2, x=x0, y=y0)],
+               agents=[agent], params=RuleParams(dt=0.2, horizon=0.2))
+    decision = assess(sc)
+    assert decision.reason.rule == "collision" and decision.time_to_collision == 0.0
 
 
 def _annulus_road(radius: float, half_width: float) -> list[list[list[float]]]:
