@@ -33,7 +33,9 @@ CURL_BODY = {"stream_id": "car-1", "timestamp": 0.0, "budget_ms": 50, "scene": {
 
 
 # [s] the gateway's safety floor while the embedded tiny MLLM (untrained) serves: the rule's
-# emergency_time, so its verdicts may escalate but never lower a rule emergency brake
+# default emergency_time, so that under the default graded policy its verdicts may escalate
+# but never lower a rule emergency brake (a request with policy "paper" or a longer
+# emergency_time can brake for contact further out, and that brake can still be lowered)
 UNTRAINED_MLLM_FLOOR_S = 2.0
 FLOOR_ENV = "DUAL_AEB_GATEWAY_HARD_BRAKE_FLOOR_S"
 
@@ -141,8 +143,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"dual-aeb up: decision log {args.log_path}")
         if _untrained_floor(args):
             print(f"dual-aeb up: the embedded MLLM is untrained, so the gateway's safety floor "
-                  f"is {UNTRAINED_MLLM_FLOOR_S} s (it may escalate, never lower a rule "
-                  f"emergency brake); set {FLOOR_ENV} to choose")
+                  f"is {UNTRAINED_MLLM_FLOOR_S} s (no rule emergency brake with contact within "
+                  f"{UNTRAINED_MLLM_FLOOR_S} s can be lowered); set {FLOOR_ENV} to choose")
         print("try:\n  curl -s -X POST " + gateway + "/v1/decide -H 'content-type: "
               "application/json' -d '" + json.dumps(CURL_BODY, separators=(",", ":")) + "'")
         print("dual-aeb up: Ctrl-C stops all three", flush=True)

@@ -13,13 +13,17 @@ from .mllm import InferResponse
 from .rule import RuleDecision
 from .scene import Scene
 
+__all__ = ["DecideRequest", "DecideResponse", "DecideTimings", "FallbackReason", "Source",
+           "image_head"]
+
 IMAGE_SIGNATURES = (b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff")  # PNG, JPEG
 _BASE64_ALPHABET = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/"
 
 
 def image_head(value: str) -> bytes:
-    """The first 9 bytes of a canonical base64 string (length a multiple of 4, at most two
-    `=` at the end, nothing outside the alphabet), which is checked whole; ValueError else.
+    """The first 9 bytes of a standard base64 string (RFC 4648 alphabet, length a multiple
+    of 4, at most two `=` and only at the end: what every encoder writes), which is checked
+    whole; ValueError else. Line-wrapped and URL-safe base64 are refused, as before.
 
     Why not decode it all: a 40 kB frame took ~100 us to decode only to read its signature
     (measured in the gateway); checking the alphabet is one C pass over the bytes.
@@ -32,8 +36,6 @@ def image_head(value: str) -> bytes:
     if len(raw) % 4 or len(raw) - len(body) > 2 or body.translate(None, _BASE64_ALPHABET):
         raise ValueError("frame is not base64: characters outside the alphabet or bad padding")
     return binascii.a2b_base64(raw[:12], strict_mode=True)
-
-__all__ = ["DecideRequest", "DecideResponse", "DecideTimings", "FallbackReason", "Source"]
 
 
 class Source(StrEnum):
