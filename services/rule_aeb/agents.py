@@ -23,7 +23,7 @@ import numpy as np
 
 from proto import Agent, PredictedPose
 
-from .arrays import floats
+from .arrays import as_complex, floats, frozen
 
 __all__ = ["AgentRollout", "AgentTable", "pack_agents", "reach_bounds", "rollout_agents",
            "rollout_table"]
@@ -52,7 +52,6 @@ class PredictionGroup:
 @dataclass(frozen=True, slots=True)
 class AgentTable:
     state: np.ndarray  # (n_agents, 8) indexed by StateIdx
-    predicted: np.ndarray  # (n_agents,) bool
     groups: tuple[PredictionGroup, ...]
     group_of: np.ndarray  # (n_agents,) index into groups, -1 for kinematic agents
     row_of: np.ndarray  # (n_agents,) the agent's place in its group's members
@@ -102,24 +101,20 @@ def pack_agents(agents: list[Agent]) -> AgentTable:
     if predictions.count(None) == n:
         return AgentTable(state, *_no_predictions(n))
     members = [i for i, p in enumerate(predictions) if p is not None]
-    predicted = np.zeros(n, dtype=bool)
-    predicted[members] = True
     group_of = np.full(n, -1)
     row_of = np.zeros(n, dtype=int)
     groups = _prediction_groups(state, members, [predictions[i] for i in members])
     for g, group in enumerate(groups):
         group_of[group.members] = g
         row_of[group.members] = np.arange(len(group.members))
-    return AgentTable(state, predicted, groups, group_of, row_of)
+    return AgentTable(state, groups, group_of, row_of)
 
 
 @functools.lru_cache(maxsize=64)
-def _no_predictions(n: int) -> tuple[np.ndarray, tuple[()], np.ndarray, np.ndarray]:
-    """predicted, groups, group_of, row_of of a table without predictions (read-only)."""
-    arrays = np.zeros(n, dtype=bool), np.full(n, -1), np.zeros(n, dtype=int)
-    for array in arrays:
-        array.flags.writeable = False
-    return arrays[0], (), arrays[1], arrays[2]
+def _no_predictions(n: int) -> tuple[tuple[()], np.ndarray, np.ndarray]:
+    """groups, group_of, row_of of a table without predictions (read-only)."""
+    group_of, row_of = frozen(np.full(n, -1), np.zeros(n, dtype=int))
+    return (), group_of, row_of
 
 
 def _prediction_groups(state: np.ndarray, members: list[int], predictions: list[list]
@@ -205,7 +200,7 @@ def _stop_time(v0: np.ndarray, a: np.ndarray) -> np.ndarray:
 
 def _kinematic(state: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """state (n, >= 6) by StateIdx -> centres x + iy and headings, each (n_times, n)."""
-    start = np.ascontiguousarray(state[:, :2]).view(np.complex128)[:, 0]
+    start = as_complex(state[:, :2])
     h0, v0, a, w = state[:, 2], state[:, 3], state[:, 4], state[:, 5]
     t = times[:, None]
     t_eff = np.minimum(t, _stop_time(v0, a))  # (n_times, n) time spent moving
@@ -228,8 +223,7 @@ def _interpolate(knot_t: np.ndarray, knots: np.ndarray, times: np.ndarray
     t0, t1 = knot_t[seg], knot_t[seg + 1]
     w = ((times - t0) / (t1 - t0))[:, None]  # > 1 past the last knot: extrapolate
     p0, p1 = knots[seg], knots[seg + 1]  # (n_times, n, 3)
-    z0 = np.ascontiguousarray(p0[:, :, :2]).view(np.complex128)[:, :, 0]
-    z1 = np.ascontiguousarray(p1[:, :, :2]).view(np.complex128)[:, :, 0]
+    z0, z1 = as_complex(p0[:, :, :2]), as_complex(p1[:, :, :2])
     h0 = p0[:, :, 2]
     return z0 + w * (z1 - z0), h0 + np.minimum(w, 1.0) * (p1[:, :, 2] - h0)
 
@@ -242,7 +236,7 @@ def rollout_table(table: AgentTable, idcs: np.ndarray, times: np.ndarray) -> Age
     """
     state = table.state[idcs]
     where, heading = _kinematic(state, times)
-    if table.groups and np.count_nonzero(table.predicted[idcs]):
+    if table.groups:
         group_of, row_of = table.group_of[idcs], table.row_of[idcs]
         for g, group in enumerate(table.groups):
             slots = np.flatnonzero(group_of == g)

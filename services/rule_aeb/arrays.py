@@ -1,4 +1,4 @@
-"""Python floats -> numpy arrays, at the lowest cost measured here."""
+"""Small array conversions the core shares: Python floats in, complex views, frozen caches."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
-__all__ = ["floats"]
+__all__ = ["as_complex", "as_pairs", "floats", "frozen"]
 
 
 def floats(values: Iterable[float], count: int) -> np.ndarray:
@@ -20,3 +20,23 @@ def floats(values: Iterable[float], count: int) -> np.ndarray:
 @functools.lru_cache(maxsize=64)
 def _packer(count: int) -> struct.Struct:
     return struct.Struct(f"{count}d")
+
+
+def as_complex(pairs: np.ndarray) -> np.ndarray:
+    """(..., 2) float64 x, y -> (...) complex x + iy: a view when x and y sit side by side
+    in memory (rows of the core's tables do), else a copy."""
+    if pairs.strides[-1] != pairs.itemsize:
+        pairs = np.ascontiguousarray(pairs)
+    return pairs.view(np.complex128)[..., 0]
+
+
+def as_pairs(z: np.ndarray) -> np.ndarray:
+    """(...) complex -> (..., 2) float64 real, imaginary parts, a view when it can be."""
+    return np.ascontiguousarray(z)[..., None].view(np.float64)
+
+
+def frozen(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The arrays, made read-only: for results cached and shared between assessments."""
+    for array in arrays:
+        array.flags.writeable = False
+    return arrays

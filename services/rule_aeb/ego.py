@@ -28,7 +28,7 @@ import numpy as np
 
 from proto import Scene
 
-from .arrays import floats
+from .arrays import floats, frozen
 from .config import RuleConfig
 
 __all__ = ["EgoRollout", "rollout_ego", "time_grid"]
@@ -207,6 +207,4 @@ def rollout_ego(scene: Scene, config: RuleConfig) -> EgoRollout:
 @functools.lru_cache(maxsize=64)
 def time_grid(n: int, dt: float) -> np.ndarray:
     """t = 0, dt, ..., n dt, read-only and shared."""
-    times = np.arange(n + 1) * dt
-    times.flags.writeable = False
-    return times
+    return frozen(np.arange(n + 1) * dt)[0]

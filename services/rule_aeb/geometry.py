@@ -16,6 +16,8 @@ from enum import IntEnum
 
 import numpy as np
 
+from .arrays import as_complex, as_pairs
+
 __all__ = ["PoseIdx", "box_corners", "boxes_overlap", "overlap_in_frame"]
 
 
@@ -42,11 +44,6 @@ def box_corners(poses: np.ndarray, length: np.ndarray | float,
     return np.stack([world_x, world_y], axis=-1)
 
 
-def _pairs(z: np.ndarray) -> np.ndarray:
-    """A complex array (...) as its (real, imaginary) pairs (..., 2), a view when it can."""
-    return np.ascontiguousarray(z)[..., None].view(np.float64)
-
-
 def overlap_in_frame(rel: np.ndarray, turn: np.ndarray, half_a: np.ndarray,
                      half_b: np.ndarray) -> np.ndarray:
     """The separating-axis test in the frame of box A (centred at 0, heading 0) -> bool (...).
@@ -59,12 +56,12 @@ def overlap_in_frame(rel: np.ndarray, turn: np.ndarray, half_a: np.ndarray,
     frame already and calls this directly; `boxes_overlap` gets there from world poses.
     """
     eps = 1e-9
-    weights = np.abs(_pairs(turn))  # |cos|, |sin|
+    weights = np.abs(as_pairs(turn))  # |cos|, |sin|
     swapped = weights[..., ::-1]
     reach_b = weights * half_b[..., :1] + swapped * half_b[..., 1:]  # B along A's axes
     reach_a = weights * half_a[..., :1] + swapped * half_a[..., 1:]  # A along B's axes
-    sep = np.abs(_pairs(rel)) > reach_b + (half_a + eps)
-    sep |= np.abs(_pairs(rel * turn.conj())) > reach_a + (half_b + eps)
+    sep = np.abs(as_pairs(rel)) > reach_b + (half_a + eps)
+    sep |= np.abs(as_pairs(rel * turn.conj())) > reach_a + (half_b + eps)
     return ~(sep[..., 0] | sep[..., 1])
 
 
@@ -73,8 +70,7 @@ def boxes_overlap(poses_a: np.ndarray, length_a: np.ndarray | float, width_a: np
                   ) -> np.ndarray:
     """Exact overlap of box pairs (broadcast over leading axes; touching counts) -> bool."""
     ha, hb = poses_a[..., PoseIdx.HEADING], poses_b[..., PoseIdx.HEADING]
-    gap = (poses_b[..., PoseIdx.X] - poses_a[..., PoseIdx.X]) \
-        + 1j * (poses_b[..., PoseIdx.Y] - poses_a[..., PoseIdx.Y])
+    gap = as_complex(poses_b[..., :PoseIdx.HEADING] - poses_a[..., :PoseIdx.HEADING])
     half_a = 0.5 * np.stack(np.broadcast_arrays(length_a, width_a), axis=-1)
     half_b = 0.5 * np.stack(np.broadcast_arrays(length_b, width_b), axis=-1)
     return overlap_in_frame(gap * np.exp(-1j * ha), np.exp(1j * (hb - ha)), half_a, half_b)

@@ -31,6 +31,7 @@ import numpy as np
 import shapely
 
 from .agents import AgentRollout, AgentTable, reach_bounds
+from .arrays import as_complex, frozen
 from .config import RuleConfig
 from .ego import EgoRollout
 from .geometry import PoseIdx, box_corners, boxes_overlap, overlap_in_frame
@@ -65,7 +66,7 @@ def _from_behind(ego_pose: np.ndarray, agent_xy: np.ndarray, rear_angle: float) 
     of pi for some headings).
     """
     heading = ego_pose[PoseIdx.HEADING]
-    gap = (agent_xy[:, 0] - ego_pose[PoseIdx.X]) + 1j * (agent_xy[:, 1] - ego_pose[PoseIdx.Y])
+    gap = as_complex(agent_xy - ego_pose[:PoseIdx.HEADING])
     seen = gap * complex(math.cos(heading), -math.sin(heading))  # in the ego's frame
     return (np.abs(np.arctan2(seen.imag, seen.real)) > rear_angle) & (gap != 0)
 
@@ -134,10 +135,7 @@ def _offset_grid(n_steps: int, n_off1: int, dt: float) -> tuple[np.ndarray, ...]
     offsets = dt * np.arange(n_off1)
     step_of, offset_of = np.divmod(np.arange(n_steps * n_off1), n_off1)
     later = step_of + offset_of
-    grid = (offsets, offsets == 0.0, later.reshape(n_steps, n_off1), step_of, offset_of)
-    for array in grid:
-        array.flags.writeable = False
-    return grid
+    return frozen(offsets, offsets == 0.0, later.reshape(n_steps, n_off1), step_of, offset_of)
 
 
 def sweep_ego(ego: EgoRollout, config: RuleConfig) -> EgoSweep:
@@ -156,8 +154,8 @@ def sweep_ego(ego: EgoRollout, config: RuleConfig) -> EgoSweep:
     hi = np.maximum.reduce(ends, axis=0)
     # rows of the ego's table hold x, y and cos, sin side by side: complex views of them;
     # a world point w is at w * frame - shift in the frame of step k projected by offset j
-    frame = ego.direction.view(np.complex128).conj()  # (n_steps, 1)
-    shift = xy.view(np.complex128) * frame + advance
+    frame = as_complex(ego.direction).conj()[:, None]  # (n_steps, 1)
+    shift = as_complex(xy)[:, None] * frame + advance
     return EgoSweep(valid, offsets, later, step_of, offset_of, frame[:, :, None],
                     shift[:, :, None], np.array((0.5 * ego.length, 0.5 * ego.width)),
                     0.5 * math.hypot(ego.length, ego.width),
@@ -186,11 +184,8 @@ def nearby_agents(ego: EgoRollout, sweep: EgoSweep, table: AgentTable,
 @functools.lru_cache(maxsize=128)
 def _no_hits(n_agents: int, n_steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Read-only collision, TTC_t and contact arrays of a scene where nothing is hit."""
-    arrays = (np.zeros((n_agents, n_steps), dtype=bool), np.full((n_agents, n_steps), np.inf),
-              np.full(n_agents, np.inf))
-    for array in arrays:
-        array.flags.writeable = False
-    return arrays
+    return frozen(np.zeros((n_agents, n_steps), dtype=bool),
+                  np.full((n_agents, n_steps), np.inf), np.full(n_agents, np.inf))
 
 
 def evaluate_triggers(ego: EgoRollout, sweep: EgoSweep, agents: AgentRollout,
