@@ -47,14 +47,6 @@ def percentiles(samples: list[float]) -> tuple[float, float]:
     return float(np.percentile(arr, 50)), float(np.percentile(arr, 99))
 
 
-def time_compute(n_agents: int, repeats: int, predictions: bool = True) -> tuple[float, float]:
-    """p50 and p99 [ms] of `repeats` back-to-back assessments of one scene."""
-    scene = road_scene(n_agents, predictions=predictions)
-    for _ in range(50):
-        assess(scene)
-    return percentiles(_samples(scene, repeats))
-
-
 def _samples(scene: Scene, repeats: int) -> list[float]:
     samples = []
     gc.disable()

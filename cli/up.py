@@ -23,6 +23,8 @@ import urllib.error
 import urllib.request
 from pathlib import Path
 
+from services.rule_aeb.config import RuleConfig
+
 __all__ = ["CURL_BODY", "UNTRAINED_MLLM_FLOOR_S", "add_arguments", "run"]
 
 PLAN = [{"t": 0.5 * i, "x": 5.0 * i, "y": 0.0} for i in range(1, 7)]
@@ -36,7 +38,7 @@ CURL_BODY = {"stream_id": "car-1", "timestamp": 0.0, "budget_ms": 50, "scene": {
 # default emergency_time, so that under the default graded policy its verdicts may escalate
 # but never lower a rule emergency brake (a request with policy "paper" or a longer
 # emergency_time can brake for contact further out, and that brake can still be lowered)
-UNTRAINED_MLLM_FLOOR_S = 2.0
+UNTRAINED_MLLM_FLOOR_S: float = RuleConfig.model_fields["emergency_time"].default
 FLOOR_ENV = "DUAL_AEB_GATEWAY_HARD_BRAKE_FLOOR_S"
 
 
