@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+import itertools
+import operator
+import struct
+from typing import Annotated, Literal, NamedTuple
 
 import shapely
 from pydantic import Field, ValidationInfo, field_validator, model_validator
@@ -19,13 +22,19 @@ from .common import (
 from .limits import check_cap
 
 __all__ = [
+    "AGENT_STATE",
     "Agent",
     "AgentAttributes",
+    "AgentList",
+    "AgentNumbers",
     "Ego",
     "PlanPoint",
     "PredictedPose",
+    "Prediction",
     "RuleParams",
     "Scene",
+    "agent_numbers",
+    "pack_poses",
 ]
 
 Vertex = Annotated[list[Finite], Field(min_length=2, max_length=2, description="[m] (x, y)")]
@@ -40,9 +49,12 @@ Accel = Annotated[float, finite(ge=-50, le=50, description="[m/s^2]")]
 TtcBound = Annotated[float, finite(gt=0, le=5.0)]
 
 
+_MIN_GAP = MIN_TIME_STEP * (1 - 1e-9)  # 1 ms spacing survives rounding
+
+
 def _strictly_increasing(times: list[float], what: str) -> None:
     for earlier, later in zip(times, times[1:], strict=False):
-        if later - earlier < MIN_TIME_STEP * (1 - 1e-9):  # 1 ms spacing survives rounding
+        if later - earlier < _MIN_GAP:
             raise ValueError(f"{what} times must increase by at least {MIN_TIME_STEP} s "
                              f"({earlier} then {later})")
 
@@ -72,6 +84,40 @@ class PredictedPose(StrictModel):
     heading: Heading
 
 
+_POSE = operator.itemgetter("t", "x", "y", "heading")
+_chain = itertools.chain.from_iterable
+
+
+def pack_poses(poses: list[PredictedPose]) -> bytes:
+    """The poses' numbers as float64 rows t, x, y, heading (native byte order)."""
+    if isinstance(poses, Prediction):
+        return poses.packed
+    values = tuple(_chain(map(_POSE, map(vars, poses))))
+    return struct.pack(f"{len(values)}d", *values)
+
+
+class Prediction(list):
+    """A validated `Agent.prediction`: the list of `PredictedPose`s it is, with `packed`, its
+    numbers as `pack_poses` gives them, read once while validating.
+
+    Validation reads every pose's time anyway (they must increase); reading the other three
+    numbers in the same pass lets the rule core take all agents' predictions as one buffer
+    instead of reading 4 attributes of each pose again, which was a third of assessing a
+    100-agent scene with predictions (measured). Like the frozen models holding it, it is
+    not to be changed in place.
+    """
+
+    __slots__ = ("packed",)
+
+    def __init__(self, poses: list[PredictedPose]) -> None:
+        super().__init__(poses)
+        values = tuple(_chain(map(_POSE, map(vars, self))))
+        times = values[::4]
+        if min(map(operator.sub, times[1:], times), default=MIN_TIME_STEP) < _MIN_GAP:
+            _strictly_increasing(times, "prediction")  # raises, naming the two times
+        self.packed = struct.pack(f"{len(values)}d", *values)
+
+
 class AgentAttributes(StrictModel):
     color: str | None = Field(None, max_length=32, description="used in the AEB-Prompt")
     label: str | None = Field(None, max_length=32,
@@ -97,11 +143,57 @@ class Agent(StrictModel):
     @field_validator("prediction")
     @classmethod
     def _prediction_ok(cls, value: list[PredictedPose] | None,
-                       info: ValidationInfo) -> list[PredictedPose] | None:
+                       info: ValidationInfo) -> Prediction | None:
         check_cap(value, info, "max_prediction_points")
-        if value is not None:
-            _strictly_increasing([p.t for p in value], "prediction")
-        return value
+        return None if value is None else Prediction(value)
+
+
+AGENT_STATE = ("x", "y", "heading", "speed", "acceleration", "yaw_rate", "length", "width")
+_STATE = operator.itemgetter(*AGENT_STATE)
+_PREDICTION = operator.itemgetter("prediction")
+
+
+class AgentNumbers(NamedTuple):
+    """The numbers of a scene's agents, as the rule core reads them into arrays."""
+
+    state: bytes  # float64 rows in AGENT_STATE order, one per agent
+    predicted: tuple[int, ...]  # the agents that have a prediction, in order
+    poses: bytes  # their predictions' poses back to back, float64 rows t, x, y, heading
+    counts: tuple[int, ...]  # poses per predicted agent
+
+
+def agent_numbers(agents: list[Agent]) -> AgentNumbers:
+    """The agents' numbers; an `AgentList` (a validated `Scene.agents`) has them already."""
+    if isinstance(agents, AgentList) and len(agents.numbers.state) == 64 * len(agents):
+        return agents.numbers
+    return _read_numbers(agents)  # not validated by `proto`, or changed since
+
+
+def _read_numbers(agents: list[Agent]) -> AgentNumbers:
+    fields = list(map(vars, agents))
+    state = struct.pack(f"{8 * len(fields)}d", *_chain(map(_STATE, fields)))
+    predictions = list(map(_PREDICTION, fields))
+    predicted = tuple(i for i, p in enumerate(predictions) if p is not None)
+    chosen = [predictions[i] for i in predicted]
+    return AgentNumbers(state, predicted, b"".join(map(pack_poses, chosen)),
+                        tuple(map(len, chosen)))
+
+
+class AgentList(list):
+    """A validated `Scene.agents`: the list of `Agent`s it is, with `numbers`, its
+    `AgentNumbers`, read once while validating.
+
+    The rule core computes on arrays; reading 8 numbers from each of 100 agent models (and
+    joining their predictions) was a fifth of assessing a 100-agent scene (measured), and
+    validation walks the agents anyway (their ids must be unique). Like the frozen models
+    holding it, it is not to be changed in place.
+    """
+
+    __slots__ = ("numbers",)
+
+    def __init__(self, agents: list[Agent]) -> None:
+        super().__init__(agents)
+        self.numbers = _read_numbers(self)
 
 
 class PlanPoint(StrictModel):
@@ -136,12 +228,12 @@ class Scene(StrictModel):
 
     @field_validator("agents")
     @classmethod
-    def _agents_ok(cls, value: list[Agent], info: ValidationInfo) -> list[Agent]:
+    def _agents_ok(cls, value: list[Agent], info: ValidationInfo) -> AgentList:
         check_cap(value, info, "max_agents")
         ids = [a.id for a in value]
         if len(set(ids)) != len(ids):
             raise ValueError("agent ids must be unique")
-        return value
+        return AgentList(value)
 
     @field_validator("plan")
     @classmethod

@@ -1,10 +1,10 @@
 """Other agents' future boxes on the rollout's time grid, for all agents at once.
 
 An agent with a `prediction` follows it, interpolated linearly in time from its current
-pose (t = 0) through the predicted poses; past the last predicted pose it goes on at the
-last segment's velocity with the last heading. An agent without one moves by a kinematic
-model from its state: constant acceleration along its heading (speed clamped at 0) and
-constant yaw rate, integrated at each step's midpoint.
+pose (t = 0) through the predicted poses, each turn taken the short way; past the last
+predicted pose it goes on at the last segment's velocity with the last heading. An agent
+without one moves by a kinematic model from its state: constant acceleration along its
+heading (speed clamped at 0) and constant yaw rate, integrated at each step's midpoint.
 
 The models are packed into arrays once (`pack_agents`); `reach_bounds` gives every agent a
 conservative bounding box over the whole rollout without rolling it out, so that only the
@@ -14,30 +14,31 @@ agents that can come near the ego are rolled out at all (the broad phase).
 from __future__ import annotations
 
 import functools
-import itertools
-import operator
 from dataclasses import dataclass
 from enum import IntEnum
 
 import numpy as np
 
-from proto import Agent, PredictedPose
+from proto import Agent
+from proto.scene import AGENT_STATE, AgentNumbers, agent_numbers
 
-from .arrays import as_complex, floats, frozen
+from .arrays import as_complex, frozen
 
 __all__ = ["AgentRollout", "AgentTable", "pack_agents", "reach_bounds", "rollout_agents",
            "rollout_table"]
 
 
 class StateIdx(IntEnum):
-    X = 0
-    Y = 1
-    HEADING = 2
-    SPEED = 3
-    ACCEL = 4
-    YAW_RATE = 5
-    LENGTH = 6
-    WIDTH = 7
+    """Columns of the agents' state rows, in the order validation packed them."""
+
+    X = AGENT_STATE.index("x")
+    Y = AGENT_STATE.index("y")
+    HEADING = AGENT_STATE.index("heading")
+    SPEED = AGENT_STATE.index("speed")
+    ACCEL = AGENT_STATE.index("acceleration")
+    YAW_RATE = AGENT_STATE.index("yaw_rate")
+    LENGTH = AGENT_STATE.index("length")
+    WIDTH = AGENT_STATE.index("width")
 
 
 @dataclass(frozen=True, slots=True)
@@ -45,8 +46,9 @@ class PredictionGroup:
     """Agents whose predictions share time stamps (a motion head gives all the same)."""
 
     members: np.ndarray  # (k,) agent indices
-    knot_t: np.ndarray  # (m,) [s] knot times, 0 first
-    knots: np.ndarray  # (m, k, 3) x, y, unwrapped heading; knot-major, as reductions want
+    stamps: np.ndarray  # (m,) [s] the predicted poses' times
+    poses: np.ndarray  # (k, m, 4) t, x, y, heading as the request gave them
+    xy: np.ndarray  # (m, k, 2) their positions knot-major, as reductions over knots want
 
 
 @dataclass(frozen=True, slots=True)
@@ -81,29 +83,17 @@ class AgentRollout:
         return np.stack((self.where.real.T, self.where.imag.T, self.heading.T), axis=-1)
 
 
-# a pydantic model keeps its field values in its __dict__: reading them there with one
-# itemgetter per object costs half of reading them as attributes (measured here)
-_STATE = operator.itemgetter("x", "y", "heading", "speed", "acceleration", "yaw_rate", "length",
-                             "width")
-# a PredictedPose's __dict__ holds its fields in their declared order, read as they come
-if list(PredictedPose.model_fields) != ["t", "x", "y", "heading"]:
-    raise ImportError("rule_aeb.agents reads PredictedPose fields as t, x, y, heading")
-_PREDICTION = operator.itemgetter("prediction")
-_chain = itertools.chain.from_iterable
-
-
 def pack_agents(agents: list[Agent]) -> AgentTable:
-    """The agents as arrays (reading the models is per agent by necessity; nothing after)."""
+    """The agents as arrays, from the numbers validation read (`proto.scene.AgentNumbers`):
+    nothing here reads a model."""
     n = len(agents)
-    fields = list(map(vars, agents))
-    state = floats(_chain(map(_STATE, fields)), 8 * n).reshape(n, 8)
-    predictions = list(map(_PREDICTION, fields))
-    if predictions.count(None) == n:
+    numbers = agent_numbers(agents)
+    state = np.frombuffer(numbers.state).reshape(n, len(AGENT_STATE))
+    if not numbers.predicted:
         return AgentTable(state, *_no_predictions(n))
-    members = [i for i, p in enumerate(predictions) if p is not None]
     group_of = np.full(n, -1)
     row_of = np.zeros(n, dtype=int)
-    groups = _prediction_groups(state, members, [predictions[i] for i in members])
+    groups = _prediction_groups(numbers)
     for g, group in enumerate(groups):
         group_of[group.members] = g
         row_of[group.members] = np.arange(len(group.members))
@@ -117,40 +107,27 @@ def _no_predictions(n: int) -> tuple[tuple[()], np.ndarray, np.ndarray]:
     return (), group_of, row_of
 
 
-def _prediction_groups(state: np.ndarray, members: list[int], predictions: list[list]
-                       ) -> tuple[PredictionGroup, ...]:
-    """The predicted agents grouped by their time stamps, all poses read in one pass."""
-    counts = list(map(len, predictions))
-    flat = floats(_chain(map(dict.values, map(vars, _chain(predictions)))),
-                   4 * sum(counts)).reshape(-1, 4)  # (total, 4) t, x, y, heading
+def _prediction_groups(numbers: AgentNumbers) -> tuple[PredictionGroup, ...]:
+    """The predicted agents grouped by their time stamps."""
+    flat = np.frombuffer(numbers.poses).reshape(-1, 4)  # (total, 4) t, x, y, heading
+    members, counts = numbers.predicted, numbers.counts
     if min(counts) == max(counts):
         rows = flat.reshape(len(members), counts[0], 4)
-        if np.array_equal(rows[:, :, 0], np.broadcast_to(rows[0, :, 0], rows.shape[:2])):
-            # the common case: shared time stamps
-            return (_group(state, np.array(members), rows[0, :, 0], rows[:, :, 1:]),)
-    by_stamps: dict[tuple[float, ...], list[int]] = {}
+        stamps = rows[0, :, 0]
+        if (rows[:, :, 0] == stamps).all():  # the common case: shared time stamps
+            return (_group(np.array(members), stamps, rows),)
+    by_stamps: dict[bytes, list[int]] = {}
     starts = np.cumsum([0, *counts]).tolist()
-    for k in range(len(members)):
-        by_stamps.setdefault(tuple(flat[starts[k]:starts[k + 1], 0].tolist()), []).append(k)
-    groups = []
-    for stamps, ks in by_stamps.items():
-        rows = np.concatenate([flat[starts[k]:starts[k + 1], 1:] for k in ks])
-        groups.append(_group(state, np.array([members[k] for k in ks]), np.array(stamps),
-                             rows.reshape(len(ks), len(stamps), 3)))
-    return tuple(groups)
+    for k in range(len(members)):  # only for predictions with different time stamps
+        by_stamps.setdefault(flat[starts[k]:starts[k + 1], 0].tobytes(), []).append(k)
+    return tuple(_group(np.array([members[k] for k in ks]), np.frombuffer(stamps),
+                        np.stack([flat[starts[k]:starts[k + 1]] for k in ks]))
+                 for stamps, ks in by_stamps.items())
 
 
-def _group(state: np.ndarray, members: np.ndarray, stamps: np.ndarray, poses: np.ndarray
-           ) -> PredictionGroup:
-    """Knots from the current poses (t = 0) through the predicted ones (k, m, 3), with the
-    headings unwrapped so that each turn is taken the short way."""
-    knots = np.empty((1 + len(stamps), len(members), 3))
-    knots[0] = state[members, :3]
-    knots[1:] = poses.transpose(1, 0, 2)
-    heading = knots[:, :, 2]
-    turn = heading[1:] - heading[:-1]
-    heading[1:] = heading[0] + np.cumsum((turn + np.pi) % (2 * np.pi) - np.pi, axis=0)
-    return PredictionGroup(members, np.concatenate(((0.0,), stamps)), knots)
+def _group(members: np.ndarray, stamps: np.ndarray, poses: np.ndarray) -> PredictionGroup:
+    return PredictionGroup(members, stamps, poses,
+                           np.ascontiguousarray(poses[:, :, 1:3].transpose(1, 0, 2)))
 
 
 def reach_bounds(table: AgentTable, horizon: float) -> tuple[np.ndarray, np.ndarray]:
@@ -174,13 +151,16 @@ def reach_bounds(table: AgentTable, horizon: float) -> tuple[np.ndarray, np.ndar
     if np.count_nonzero(turning):
         lo[turning] = xy[turning] - arc[turning, None]
         hi[turning] = xy[turning] + arc[turning, None]
-    for group in table.groups:
-        knots = group.knots[:, :, :2]  # (m, k, 2)
-        extra = max(0.0, horizon - float(group.knot_t[-1]))
-        velocity = (knots[-1] - knots[-2]) / (group.knot_t[-1] - group.knot_t[-2])
-        tip = knots[-1] + velocity * extra
-        lo[group.members] = np.minimum(knots.min(axis=0), tip)
-        hi[group.members] = np.maximum(knots.max(axis=0), tip)
+    for group in table.groups:  # their knots' box, and the extrapolation past the last
+        start = xy[group.members]
+        knots = group.xy  # (m, k, 2)
+        t_last = float(group.stamps[-1])
+        prev, t_prev = ((knots[-2], float(group.stamps[-2])) if len(group.stamps) > 1
+                        else (start, 0.0))
+        extra = max(0.0, horizon - t_last) / (t_last - t_prev)
+        tip = knots[-1] + (knots[-1] - prev) * extra
+        lo[group.members] = np.minimum(np.minimum(knots.min(axis=0), start), tip)
+        hi[group.members] = np.maximum(np.maximum(knots.max(axis=0), start), tip)
     reach = 0.5 * np.hypot(s[:, StateIdx.LENGTH], s[:, StateIdx.WIDTH])[:, None]
     lo -= reach
     hi += reach
@@ -215,17 +195,35 @@ def _kinematic(state: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.nda
     return where, h0 + w * t
 
 
-def _interpolate(knot_t: np.ndarray, knots: np.ndarray, times: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """Agents sharing knot times (m,) with knots (m, n, 3) -> centres x + iy and headings,
-    each (n_times, n)."""
-    seg = np.searchsorted(knot_t[1:-1], times, side="right")  # (n_times,) in [0, m - 2]
-    t0, t1 = knot_t[seg], knot_t[seg + 1]
-    w = ((times - t0) / (t1 - t0))[:, None]  # > 1 past the last knot: extrapolate
-    p0, p1 = knots[seg], knots[seg + 1]  # (n_times, n, 3)
-    z0, z1 = as_complex(p0[:, :, :2]), as_complex(p1[:, :, :2])
-    h0 = p0[:, :, 2]
-    return z0 + w * (z1 - z0), h0 + np.minimum(w, 1.0) * (p1[:, :, 2] - h0)
+def _interpolate(state: np.ndarray, group: PredictionGroup, rows: np.ndarray,
+                 times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Agents `rows` of a group (their `state` rows) -> centres x + iy and headings, each
+    (n_times, len(rows)): the knots (t = 0, then the predicted poses), headings unwrapped,
+    each time between the two knots `_segments` gives."""
+    knots = np.empty((1 + len(group.stamps), len(rows), 3))  # x, y, heading
+    knots[0] = state[:, :3]
+    knots[1:] = group.poses[rows, :, 1:].transpose(1, 0, 2)
+    heading = knots[:, :, 2]
+    turn = heading[1:] - heading[:-1]
+    if np.abs(turn).max() > np.pi:  # unwrap: each turn the short way
+        heading[1:] = heading[0] + np.cumsum((turn + np.pi) % (2 * np.pi) - np.pi, axis=0)
+    seg, w = _segments(group.stamps.tobytes(), times.tobytes())
+    p0 = knots[seg]  # (n_times, len(rows), 3)
+    poses = p0 + w * (knots[seg + 1] - p0)
+    return as_complex(poses[:, :, :2]), poses[:, :, 2]
+
+
+@functools.lru_cache(maxsize=64)
+def _segments(stamps: bytes, times: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """For each of `times`, the knot (t = 0, then `stamps`) that starts its segment (the
+    last one past the last knot), and the weights of the segment's end for x, y and
+    heading, (n_times, 1, 3): positions extrapolate past the last knot, headings hold.
+    Cached: a motion head's stamps and the rollout's grid recur request after request."""
+    knot_t = np.concatenate(((0.0,), np.frombuffer(stamps)))
+    grid = np.frombuffer(times)
+    seg = np.searchsorted(knot_t[1:-1], grid, side="right")  # (n_times,) in [0, m - 1]
+    w = (grid - knot_t[seg]) / (knot_t[seg + 1] - knot_t[seg])
+    return frozen(seg, np.stack((w, w, np.minimum(w, 1.0)), axis=-1)[:, None, :])
 
 
 def rollout_table(table: AgentTable, idcs: np.ndarray, times: np.ndarray) -> AgentRollout:
@@ -242,7 +240,7 @@ def rollout_table(table: AgentTable, idcs: np.ndarray, times: np.ndarray) -> Age
             slots = np.flatnonzero(group_of == g)
             if len(slots):
                 where[:, slots], heading[:, slots] = _interpolate(
-                    group.knot_t, group.knots[:, row_of[slots]], times)
+                    state[slots], group, row_of[slots], times)
     return AgentRollout(where, heading, state[:, StateIdx.LENGTH:StateIdx.WIDTH + 1])
 
 

@@ -113,3 +113,28 @@ def test_frame_base64_check_accepts_encodings_and_nothing_binascii_refuses(
     except ValueError:
         return
     assert head == binascii.a2b_base64(text, strict_mode=True)[:9]
+
+
+def test_validation_packs_the_agents_numbers_once() -> None:
+    """A validated scene's agents carry their numbers (what the rule core reads); lists
+    not validated by proto, or changed since, are read afresh instead."""
+    import struct
+
+    from proto.scene import AGENT_STATE, AgentList, agent_numbers
+
+    raw = {"id": "a", "category": "vehicle", "x": 1.0, "y": 2.0, "heading": 0.5, "speed": 3.0,
+           "length": 4.0, "width": 2.0,
+           "prediction": [{"t": 1.0, "x": 4.0, "y": 2.0, "heading": 0.5},
+                          {"t": 2.0, "x": 7.0, "y": 2.5, "heading": 0.6}]}
+    plain = {**raw, "id": "b", "prediction": None}
+    scene = Scene.model_validate({"ego": {"speed": 1.0}, "plan": [{"t": 1.0, "x": 1.0, "y": 0.0}],
+                                  "agents": [plain, raw]})
+    assert isinstance(scene.agents, AgentList)
+    numbers = agent_numbers(scene.agents)
+    state = struct.unpack(f"{2 * len(AGENT_STATE)}d", numbers.state)
+    assert state[len(AGENT_STATE):] == (1.0, 2.0, 0.5, 3.0, 0.0, 0.0, 4.0, 2.0)
+    assert numbers.predicted == (1,) and numbers.counts == (2,)
+    assert struct.unpack("8d", numbers.poses) == (1.0, 4.0, 2.0, 0.5, 2.0, 7.0, 2.5, 0.6)
+    assert agent_numbers(list(scene.agents)) == numbers  # read from the models: the same
+    scene.agents.pop()  # changed in place: its numbers no longer describe it
+    assert agent_numbers(scene.agents).predicted == ()

@@ -108,3 +108,30 @@ def test_mixed_agents_keep_their_order() -> None:
 def test_request_params_override_the_configuration() -> None:
     config = RuleConfig().with_params(RuleParams(dt=0.1, horizon=2.0, policy="paper"))
     assert (config.dt, config.horizon, config.policy, config.n_steps) == (0.1, 2.0, "paper", 20)
+
+
+def test_a_prediction_across_plus_minus_pi_turns_the_short_way() -> None:
+    """Headings 3.0 then -3.0 rad are 0.28 rad apart through pi, not 6 rad through 0."""
+    times = np.array([0.0, 0.5, 1.0, 1.5, 2.0])
+    agent = Agent(id="u", category="vehicle", x=0, y=0, heading=3.0, length=4, width=2,
+                  prediction=[PredictedPose(t=1.0, x=-1.0, y=0.0, heading=-3.0),
+                              PredictedPose(t=2.0, x=-2.0, y=0.0, heading=3.0)])
+    heading = rollout_agents([agent], times).poses[0, :, 2]
+    turn = 2 * math.pi - 6.0
+    assert heading == pytest.approx([3.0, 3.0 + turn / 2, 3.0 + turn, 3.0 + turn / 2, 3.0])
+
+
+def test_predictions_with_different_time_stamps_each_follow_their_own() -> None:
+    """Agents whose predictions differ in length and time stamps (grouped by stamps) move
+    as each would alone."""
+    times = np.arange(0, 16) * 0.2
+    agents = [Agent(id=str(i), category="vehicle", x=0.0, y=3.0 * i, heading=0.0, speed=5.0,
+                    length=4, width=2, prediction=[
+                        PredictedPose(t=step * k, x=(5.0 + i) * step * k, y=3.0 * i + 0.1 * k,
+                                      heading=0.05 * k) for k in range(1, count + 1)])
+              for i, (step, count) in enumerate([(0.5, 6), (1.0, 3), (0.5, 6), (0.3, 2)])]
+    together = rollout_agents(agents, times).poses
+    for i, agent in enumerate(agents):
+        assert together[i] == pytest.approx(rollout_agents([agent], times).poses[0], abs=1e-12)
+    # agent 1: at t = 1.4 between its knots at 1.0 (x = 6) and 2.0 (x = 12)
+    assert together[1, 7, 0] == pytest.approx(6.0 + 0.4 * 6.0)

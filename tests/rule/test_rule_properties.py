@@ -80,6 +80,19 @@ def test_any_finite_scene_is_answered_the_same_way_twice(scene: Scene) -> None:
     assert first.aeb_prompt.startswith("Initial decision: ")
 
 
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(scenes())
+def test_scenes_built_without_validation_get_the_same_decision(scene: Scene) -> None:
+    """The core reads the numbers validation packed; a scene assembled by `model_construct`
+    (plain lists, nothing packed) must be read from its models to the same decision."""
+    agents = [Agent.model_construct(**{**dict(a), "prediction": None if a.prediction is None
+                                       else list(a.prediction)}) for a in scene.agents]
+    unvalidated = Scene.model_construct(**{**dict(scene), "agents": agents})
+    assert type(unvalidated.agents) is list
+    keys = {"compute_ms"}
+    assert assess(unvalidated).model_dump(exclude=keys) == assess(scene).model_dump(exclude=keys)
+
+
 far = st.floats(-1e5, 1e5, allow_nan=False)
 
 
