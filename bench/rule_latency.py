@@ -4,22 +4,27 @@
                                  [--http-repeats 1000]
 
 Compute is `assess(scene)` on an already-validated scene (rollout, triggers, decision,
-prompt). The round trip is a keep-alive `http.client` connection POSTing the scene's JSON to a live
+prompt): validation has read the agents' numbers into packed buffers already
+(`proto.scene.AgentNumbers`), so one more column times parsing the scene's JSON with
+`Scene.model_validate_json` and assessing it, the whole work of a request but HTTP. The
+round trip is a keep-alive `http.client` connection POSTing the scene's JSON to a live
 `dual-aeb serve rule` process on 127.0.0.1, one request at a time: parsing, validation,
 compute and serialisation included. Scenes: `bench.scenes.road_scene` (15 steps of 0.2 s),
-half of the agents with a 6-point prediction; one column repeats compute with none. The two
-compute scenes alternate in rounds; a p50 is the median of the rounds' p50s.
+half of the agents with a 6-point prediction; one column repeats compute with none. The
+compute cases alternate in rounds; a p50 is the median of the rounds' p50s.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import gc
 import http.client
 import os
 import platform
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from urllib.parse import urlsplit
 
@@ -47,13 +52,13 @@ def percentiles(samples: list[float]) -> tuple[float, float]:
     return float(np.percentile(arr, 50)), float(np.percentile(arr, 99))
 
 
-def _samples(scene: Scene, repeats: int) -> list[float]:
+def _samples(work: Callable[[], object], repeats: int) -> list[float]:
     samples = []
     gc.disable()
     try:
         for _ in range(repeats):
             start = time.perf_counter()
-            assess(scene)
+            work()
             samples.append(time.perf_counter() - start)
     finally:
         gc.enable()
@@ -68,23 +73,31 @@ class ComputeTiming:
 
 
 def time_compute_rounds(n_agents: int, repeats: int, rounds: int = 5
-                        ) -> dict[bool, ComputeTiming]:
-    """Compute timings with and without predictions (keyed by that), measured in `rounds`
-    rounds that alternate the two scenes, so that both see the same moments of this shared
-    VM and one burst of noise moves one round, not the result."""
+                        ) -> dict[str, ComputeTiming]:
+    """Compute timings of `assess` with predictions ("predictions") and without ("none"),
+    and of parsing the scene with predictions and assessing it ("parse"), measured in
+    `rounds` rounds that alternate the cases, so that all see the same moments of this
+    shared VM and one burst of noise moves one round, not the result."""
     scenes = {p: road_scene(n_agents, predictions=p) for p in (True, False)}
-    for scene in scenes.values():
+    body = scenes[True].model_dump_json(exclude_none=True).encode()
+    cases: dict[str, Callable[[], object]] = {
+        "predictions": functools.partial(assess, scenes[True]),
+        "none": functools.partial(assess, scenes[False]),
+        "parse": lambda: assess(Scene.model_validate_json(body)),
+    }
+    for work in cases.values():
         for _ in range(50):
-            assess(scene)
-    pooled: dict[bool, list[float]] = {p: [] for p in scenes}
-    medians: dict[bool, list[float]] = {p: [] for p in scenes}
+            work()
+    pooled: dict[str, list[float]] = {case: [] for case in cases}
+    medians: dict[str, list[float]] = {case: [] for case in cases}
     for _ in range(rounds):
-        for p, scene in scenes.items():
-            samples = _samples(scene, max(1, repeats // rounds))
-            pooled[p] += samples
-            medians[p].append(float(np.median(samples)) * 1e3)
-    return {p: ComputeTiming(float(np.median(medians[p])), (min(medians[p]), max(medians[p])),
-                             percentiles(pooled[p])[1]) for p in scenes}
+        for case, work in cases.items():
+            samples = _samples(work, max(1, repeats // rounds))
+            pooled[case] += samples
+            medians[case].append(float(np.median(samples)) * 1e3)
+    return {case: ComputeTiming(float(np.median(medians[case])),
+                                (min(medians[case]), max(medians[case])),
+                                percentiles(pooled[case])[1]) for case in cases}
 
 
 def time_http(url: str, n_agents: int, repeats: int) -> tuple[float, float]:
@@ -121,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--agents", type=int, nargs="+", default=[0, 10, 50, 100, 200])
     parser.add_argument("--repeats", type=int, default=2000, help="per scene, over all rounds")
     parser.add_argument("--rounds", type=int, default=5,
-                        help="rounds alternating the scenes with and without predictions")
+                        help="rounds alternating the compute cases")
     parser.add_argument("--http-repeats", type=int, default=1000)
     parser.add_argument("--url", default=None, help="a running rule service (default: start one)")
     args = parser.parse_args(argv)
@@ -131,17 +144,20 @@ def main(argv: list[str] | None = None) -> int:
         for n in args.agents:
             compute = time_compute_rounds(n, args.repeats, args.rounds)
             h50, h99 = time_http(url, n, args.http_repeats)
-            rows.append((n, compute[True], compute[False], h50, h99))
+            rows.append((n, compute, h50, h99))
     print(f"Rule AEB latency; {machine()}; load average {os.getloadavg()[0]:.1f}; 15 steps of "
           f"0.2 s; road_scene(seed 0); compute p50: median over {args.rounds} rounds [range]")
     print()
     print("| agents | compute p50 (ms) | compute p99 (ms) | compute p50, no predictions (ms) "
-          "| HTTP p50 (ms) | HTTP p99 (ms) |")
-    print("|---:|---:|---:|---:|---:|---:|")
-    for n, pred, kin, h50, h99 in rows:
-        print(f"| {n} | {pred.p50:.3f} [{pred.p50_range[0]:.3f}, {pred.p50_range[1]:.3f}] "
-              f"| {pred.p99:.3f} | {kin.p50:.3f} [{kin.p50_range[0]:.3f}, "
-              f"{kin.p50_range[1]:.3f}] | {h50:.3f} | {h99:.3f} |")
+          "| parse + compute p50 (ms) | HTTP p50 (ms) | HTTP p99 (ms) |")
+    print("|---:|---:|---:|---:|---:|---:|---:|")
+
+    def p50(timing: ComputeTiming) -> str:
+        return f"{timing.p50:.3f} [{timing.p50_range[0]:.3f}, {timing.p50_range[1]:.3f}]"
+
+    for n, compute, h50, h99 in rows:
+        print(f"| {n} | {p50(compute['predictions'])} | {compute['predictions'].p99:.3f} "
+              f"| {p50(compute['none'])} | {p50(compute['parse'])} | {h50:.3f} | {h99:.3f} |")
     return 0
 
 
