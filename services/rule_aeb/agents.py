@@ -48,7 +48,8 @@ class PredictionGroup:
     members: np.ndarray  # (k,) agent indices
     stamps: np.ndarray  # (m,) [s] the predicted poses' times
     poses: np.ndarray  # (k, m, 4) t, x, y, heading as the request gave them
-    xy: np.ndarray  # (m, k, 2) their positions knot-major, as reductions over knots want
+    xy: np.ndarray  # (m + 1, k, 2) positions at t = 0 then the poses', knot-major (as
+    #                 reductions over knots want)
 
 
 @dataclass(frozen=True, slots=True)
@@ -93,7 +94,7 @@ def pack_agents(agents: list[Agent]) -> AgentTable:
         return AgentTable(state, *_no_predictions(n))
     group_of = np.full(n, -1)
     row_of = np.zeros(n, dtype=int)
-    groups = _prediction_groups(numbers)
+    groups = _prediction_groups(state, numbers)
     for g, group in enumerate(groups):
         group_of[group.members] = g
         row_of[group.members] = np.arange(len(group.members))
@@ -107,7 +108,8 @@ def _no_predictions(n: int) -> tuple[tuple[()], np.ndarray, np.ndarray]:
     return (), group_of, row_of
 
 
-def _prediction_groups(numbers: AgentNumbers) -> tuple[PredictionGroup, ...]:
+def _prediction_groups(state: np.ndarray, numbers: AgentNumbers
+                       ) -> tuple[PredictionGroup, ...]:
     """The predicted agents grouped by their time stamps."""
     flat = np.frombuffer(numbers.poses).reshape(-1, 4)  # (total, 4) t, x, y, heading
     members, counts = numbers.predicted, numbers.counts
@@ -115,19 +117,22 @@ def _prediction_groups(numbers: AgentNumbers) -> tuple[PredictionGroup, ...]:
         rows = flat.reshape(len(members), counts[0], 4)
         stamps = rows[0, :, 0]
         if (rows[:, :, 0] == stamps).all():  # the common case: shared time stamps
-            return (_group(np.array(members), stamps, rows),)
+            return (_group(state, np.array(members), stamps, rows),)
     by_stamps: dict[bytes, list[int]] = {}
     starts = np.cumsum([0, *counts]).tolist()
     for k in range(len(members)):  # only for predictions with different time stamps
         by_stamps.setdefault(flat[starts[k]:starts[k + 1], 0].tobytes(), []).append(k)
-    return tuple(_group(np.array([members[k] for k in ks]), np.frombuffer(stamps),
+    return tuple(_group(state, np.array([members[k] for k in ks]), np.frombuffer(stamps),
                         np.stack([flat[starts[k]:starts[k + 1]] for k in ks]))
                  for stamps, ks in by_stamps.items())
 
 
-def _group(members: np.ndarray, stamps: np.ndarray, poses: np.ndarray) -> PredictionGroup:
-    return PredictionGroup(members, stamps, poses,
-                           np.ascontiguousarray(poses[:, :, 1:3].transpose(1, 0, 2)))
+def _group(state: np.ndarray, members: np.ndarray, stamps: np.ndarray, poses: np.ndarray
+           ) -> PredictionGroup:
+    xy = np.empty((1 + len(stamps), len(members), 2))
+    xy[0] = state[members, :2]
+    xy[1:] = poses[:, :, 1:3].transpose(1, 0, 2)
+    return PredictionGroup(members, stamps, poses, xy)
 
 
 def reach_bounds(table: AgentTable, horizon: float) -> tuple[np.ndarray, np.ndarray]:
@@ -152,15 +157,13 @@ def reach_bounds(table: AgentTable, horizon: float) -> tuple[np.ndarray, np.ndar
         lo[turning] = xy[turning] - arc[turning, None]
         hi[turning] = xy[turning] + arc[turning, None]
     for group in table.groups:  # their knots' box, and the extrapolation past the last
-        start = xy[group.members]
-        knots = group.xy  # (m, k, 2)
+        knots = group.xy  # (m + 1, k, 2)
         t_last = float(group.stamps[-1])
-        prev, t_prev = ((knots[-2], float(group.stamps[-2])) if len(group.stamps) > 1
-                        else (start, 0.0))
+        t_prev = float(group.stamps[-2]) if len(group.stamps) > 1 else 0.0
         extra = max(0.0, horizon - t_last) / (t_last - t_prev)
-        tip = knots[-1] + (knots[-1] - prev) * extra
-        lo[group.members] = np.minimum(np.minimum(knots.min(axis=0), start), tip)
-        hi[group.members] = np.maximum(np.maximum(knots.max(axis=0), start), tip)
+        tip = knots[-1] + (knots[-1] - knots[-2]) * extra
+        lo[group.members] = np.minimum(knots.min(axis=0), tip)
+        hi[group.members] = np.maximum(knots.max(axis=0), tip)
     reach = 0.5 * np.hypot(s[:, StateIdx.LENGTH], s[:, StateIdx.WIDTH])[:, None]
     lo -= reach
     hi += reach
@@ -199,7 +202,7 @@ def _interpolate(state: np.ndarray, group: PredictionGroup, rows: np.ndarray,
                  times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Agents `rows` of a group (their `state` rows) -> centres x + iy and headings, each
     (n_times, len(rows)): the knots (t = 0, then the predicted poses), headings unwrapped,
-    each time between the two knots `_segments` gives."""
+    weighed onto the grid by `_weights` in one product."""
     knots = np.empty((1 + len(group.stamps), len(rows), 3))  # x, y, heading
     knots[0] = state[:, :3]
     knots[1:] = group.poses[rows, :, 1:].transpose(1, 0, 2)
@@ -207,23 +210,27 @@ def _interpolate(state: np.ndarray, group: PredictionGroup, rows: np.ndarray,
     turn = heading[1:] - heading[:-1]
     if np.abs(turn).max() > np.pi:  # unwrap: each turn the short way
         heading[1:] = heading[0] + np.cumsum((turn + np.pi) % (2 * np.pi) - np.pi, axis=0)
-    seg, w = _segments(group.stamps.tobytes(), times.tobytes())
-    p0 = knots[seg]  # (n_times, len(rows), 3)
-    poses = p0 + w * (knots[seg + 1] - p0)
-    return as_complex(poses[:, :, :2]), poses[:, :, 2]
+    weighed = _weights(group.stamps.tobytes(), times.tobytes()) @ knots.reshape(len(knots), -1)
+    by_position, by_heading = weighed.reshape(2, len(times), len(rows), 3)
+    return as_complex(by_position[:, :, :2]), by_heading[:, :, 2]
 
 
 @functools.lru_cache(maxsize=64)
-def _segments(stamps: bytes, times: bytes) -> tuple[np.ndarray, np.ndarray]:
-    """For each of `times`, the knot (t = 0, then `stamps`) that starts its segment (the
-    last one past the last knot), and the weights of the segment's end for x, y and
-    heading, (n_times, 1, 3): positions extrapolate past the last knot, headings hold.
-    Cached: a motion head's stamps and the rollout's grid recur request after request."""
+def _weights(stamps: bytes, times: bytes) -> np.ndarray:
+    """Linear interpolation from knots at t = 0 and `stamps` to `times`, as matrices
+    (2, n_times, n_knots): for positions, extrapolating past the last knot along the last
+    segment, and for headings, holding the last. Cached: a motion head's stamps and the
+    rollout's grid recur request after request."""
     knot_t = np.concatenate(((0.0,), np.frombuffer(stamps)))
     grid = np.frombuffer(times)
     seg = np.searchsorted(knot_t[1:-1], grid, side="right")  # (n_times,) in [0, m - 1]
     w = (grid - knot_t[seg]) / (knot_t[seg + 1] - knot_t[seg])
-    return frozen(seg, np.stack((w, w, np.minimum(w, 1.0)), axis=-1)[:, None, :])
+    rows = np.arange(len(grid))
+    weights = np.zeros((2, len(grid), len(knot_t)))
+    for kind, w_kind in enumerate((w, np.minimum(w, 1.0))):
+        weights[kind, rows, seg] = 1.0 - w_kind
+        weights[kind, rows, seg + 1] = w_kind
+    return frozen(weights)[0]
 
 
 def rollout_table(table: AgentTable, idcs: np.ndarray, times: np.ndarray) -> AgentRollout:
