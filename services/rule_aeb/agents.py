@@ -6,9 +6,10 @@ predicted pose it goes on at the last segment's velocity with the last heading. 
 without one moves by a kinematic model from its state: constant acceleration along its
 heading (speed clamped at 0) and constant yaw rate, integrated at each step's midpoint.
 
-The models are packed into arrays once (`pack_agents`); `reach_bounds` gives every agent a
-conservative bounding box over the whole rollout without rolling it out, so that only the
-agents that can come near the ego are rolled out at all (the broad phase).
+The agents become arrays once (`pack_agents`, from the buffers validation packed);
+`reach_bounds` gives every agent a conservative bounding box over the whole rollout without
+rolling it out, so that only the agents that can come near the ego are rolled out at all
+(the broad phase).
 """
 
 from __future__ import annotations
