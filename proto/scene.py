@@ -30,11 +30,9 @@ __all__ = [
     "Ego",
     "PlanPoint",
     "PredictedPose",
-    "Prediction",
     "RuleParams",
     "Scene",
     "agent_numbers",
-    "pack_poses",
 ]
 
 Vertex = Annotated[list[Finite], Field(min_length=2, max_length=2, description="[m] (x, y)")]
@@ -49,12 +47,9 @@ Accel = Annotated[float, finite(ge=-50, le=50, description="[m/s^2]")]
 TtcBound = Annotated[float, finite(gt=0, le=5.0)]
 
 
-_MIN_GAP = MIN_TIME_STEP * (1 - 1e-9)  # 1 ms spacing survives rounding
-
-
 def _strictly_increasing(times: list[float], what: str) -> None:
     for earlier, later in zip(times, times[1:], strict=False):
-        if later - earlier < _MIN_GAP:
+        if later - earlier < MIN_TIME_STEP * (1 - 1e-9):  # 1 ms spacing survives rounding
             raise ValueError(f"{what} times must increase by at least {MIN_TIME_STEP} s "
                              f"({earlier} then {later})")
 
@@ -88,36 +83,6 @@ _POSE = operator.itemgetter("t", "x", "y", "heading")
 _chain = itertools.chain.from_iterable
 
 
-def pack_poses(poses: list[PredictedPose]) -> bytes:
-    """The poses' numbers as float64 rows t, x, y, heading (native byte order)."""
-    if isinstance(poses, Prediction):
-        return poses.packed
-    values = tuple(_chain(map(_POSE, map(vars, poses))))
-    return struct.pack(f"{len(values)}d", *values)
-
-
-class Prediction(list):
-    """A validated `Agent.prediction`: the list of `PredictedPose`s it is, with `packed`, its
-    numbers as `pack_poses` gives them, read once while validating.
-
-    Validation reads every pose's time anyway (they must increase); reading the other three
-    numbers in the same pass lets the rule core take all agents' predictions as one buffer
-    instead of reading 4 attributes of each pose again, which was a third of assessing a
-    100-agent scene with predictions (measured). Like the frozen models holding it, it is
-    not to be changed in place.
-    """
-
-    __slots__ = ("packed",)
-
-    def __init__(self, poses: list[PredictedPose]) -> None:
-        super().__init__(poses)
-        values = tuple(_chain(map(_POSE, map(vars, self))))
-        times = values[::4]
-        if min(map(operator.sub, times[1:], times), default=MIN_TIME_STEP) < _MIN_GAP:
-            _strictly_increasing(times, "prediction")  # raises, naming the two times
-        self.packed = struct.pack(f"{len(values)}d", *values)
-
-
 class AgentAttributes(StrictModel):
     color: str | None = Field(None, max_length=32, description="used in the AEB-Prompt")
     label: str | None = Field(None, max_length=32,
@@ -143,9 +108,11 @@ class Agent(StrictModel):
     @field_validator("prediction")
     @classmethod
     def _prediction_ok(cls, value: list[PredictedPose] | None,
-                       info: ValidationInfo) -> Prediction | None:
+                       info: ValidationInfo) -> list[PredictedPose] | None:
         check_cap(value, info, "max_prediction_points")
-        return None if value is None else Prediction(value)
+        if value is not None:
+            _strictly_increasing([p.t for p in value], "prediction")
+        return value
 
 
 AGENT_STATE = ("x", "y", "heading", "speed", "acceleration", "yaw_rate", "length", "width")
@@ -163,10 +130,14 @@ class AgentNumbers(NamedTuple):
 
 
 def agent_numbers(agents: list[Agent]) -> AgentNumbers:
-    """The agents' numbers; an `AgentList` (a validated `Scene.agents`) has them already."""
-    if isinstance(agents, AgentList) and len(agents.numbers.state) == 64 * len(agents):
-        return agents.numbers
-    return _read_numbers(agents)  # not validated by `proto`, or changed since
+    """The agents' numbers. A validated `Scene.agents` (an `AgentList`) reads them once and
+    keeps them; any other list is read each time."""
+    if not isinstance(agents, AgentList):
+        return _read_numbers(agents)
+    numbers = agents._numbers
+    if numbers is None or len(numbers.state) != 64 * len(agents):  # unread, or changed since
+        numbers = agents._numbers = _read_numbers(agents)
+    return numbers
 
 
 def _read_numbers(agents: list[Agent]) -> AgentNumbers:
@@ -175,25 +146,27 @@ def _read_numbers(agents: list[Agent]) -> AgentNumbers:
     predictions = list(map(_PREDICTION, fields))
     predicted = tuple(i for i, p in enumerate(predictions) if p is not None)
     chosen = [predictions[i] for i in predicted]
-    return AgentNumbers(state, predicted, b"".join(map(pack_poses, chosen)),
-                        tuple(map(len, chosen)))
+    counts = tuple(map(len, chosen))
+    poses = struct.pack(f"{4 * sum(counts)}d", *_chain(map(_POSE, map(vars, _chain(chosen)))))
+    return AgentNumbers(state, predicted, poses, counts)
 
 
 class AgentList(list):
-    """A validated `Scene.agents`: the list of `Agent`s it is, with `numbers`, its
-    `AgentNumbers`, read once while validating.
+    """A validated `Scene.agents`: the list of `Agent`s it is, keeping the `AgentNumbers`
+    that `agent_numbers` reads from it the first time.
 
-    The rule core computes on arrays; reading 8 numbers from each of 100 agent models (and
-    joining their predictions) was a fifth of assessing a 100-agent scene (measured), and
-    validation walks the agents anyway (their ids must be unique). Like the frozen models
-    holding it, it is not to be changed in place.
+    The rule core computes on arrays; reading 8 numbers from each of 100 agent models and
+    the poses of their predictions was a quarter to a third of assessing a 100-agent scene
+    (measured). The rule service reads them while parsing a request; a gateway that only
+    forwards the scene never does. Like the frozen models holding it, it is not to be
+    changed in place (a change of length is noticed, and read again).
     """
 
-    __slots__ = ("numbers",)
+    __slots__ = ("_numbers",)
 
     def __init__(self, agents: list[Agent]) -> None:
         super().__init__(agents)
-        self.numbers = _read_numbers(self)
+        self._numbers: AgentNumbers | None = None
 
 
 class PlanPoint(StrictModel):

@@ -6,7 +6,7 @@ predicted pose it goes on at the last segment's velocity with the last heading. 
 without one moves by a kinematic model from its state: constant acceleration along its
 heading (speed clamped at 0) and constant yaw rate, integrated at each step's midpoint.
 
-The agents become arrays once (`pack_agents`, from the buffers validation packed);
+The agents become arrays once (`pack_agents`, from `proto.scene.agent_numbers`' buffers);
 `reach_bounds` gives every agent a conservative bounding box over the whole rollout without
 rolling it out, so that only the agents that can come near the ego are rolled out at all
 (the broad phase).
@@ -30,7 +30,7 @@ __all__ = ["AgentRollout", "AgentTable", "pack_agents", "reach_bounds", "rollout
 
 
 class StateIdx(IntEnum):
-    """Columns of the agents' state rows, in the order validation packed them."""
+    """Columns of the agents' state rows, in `proto.scene.AGENT_STATE` order."""
 
     X = AGENT_STATE.index("x")
     Y = AGENT_STATE.index("y")
@@ -86,8 +86,8 @@ class AgentRollout:
 
 
 def pack_agents(agents: list[Agent]) -> AgentTable:
-    """The agents as arrays, from the numbers validation read (`proto.scene.AgentNumbers`):
-    nothing here reads a model."""
+    """The agents as arrays, from their numbers (`proto.scene.agent_numbers`: read from the
+    models once per validated scene); nothing here reads a model."""
     n = len(agents)
     numbers = agent_numbers(agents)
     state = np.frombuffer(numbers.state).reshape(n, len(AGENT_STATE))

@@ -115,9 +115,9 @@ def test_frame_base64_check_accepts_encodings_and_nothing_binascii_refuses(
     assert head == binascii.a2b_base64(text, strict_mode=True)[:9]
 
 
-def test_validation_packs_the_agents_numbers_once() -> None:
-    """A validated scene's agents carry their numbers (what the rule core reads); lists
-    not validated by proto, or changed since, are read afresh instead."""
+def test_a_validated_scene_reads_its_agents_numbers_once() -> None:
+    """A validated scene's agents keep the numbers the rule core reads, read the first time;
+    lists not validated by proto are read every time, and a changed list is read again."""
     import struct
 
     from proto.scene import AGENT_STATE, AgentList, agent_numbers
@@ -131,10 +131,12 @@ def test_validation_packs_the_agents_numbers_once() -> None:
                                   "agents": [plain, raw]})
     assert isinstance(scene.agents, AgentList)
     numbers = agent_numbers(scene.agents)
+    assert agent_numbers(scene.agents) is numbers  # kept
     state = struct.unpack(f"{2 * len(AGENT_STATE)}d", numbers.state)
     assert state[len(AGENT_STATE):] == (1.0, 2.0, 0.5, 3.0, 0.0, 0.0, 4.0, 2.0)
     assert numbers.predicted == (1,) and numbers.counts == (2,)
     assert struct.unpack("8d", numbers.poses) == (1.0, 4.0, 2.0, 0.5, 2.0, 7.0, 2.5, 0.6)
-    assert agent_numbers(list(scene.agents)) == numbers  # read from the models: the same
+    assert agent_numbers(list(scene.agents)) == numbers
+    assert agent_numbers(list(scene.agents)) is not agent_numbers(list(scene.agents))
     scene.agents.pop()  # changed in place: its numbers no longer describe it
     assert agent_numbers(scene.agents).predicted == ()

@@ -83,10 +83,9 @@ def test_any_finite_scene_is_answered_the_same_way_twice(scene: Scene) -> None:
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(scenes())
 def test_scenes_built_without_validation_get_the_same_decision(scene: Scene) -> None:
-    """The core reads the numbers validation packed; a scene assembled by `model_construct`
-    (plain lists, nothing packed) must be read from its models to the same decision."""
-    agents = [Agent.model_construct(**{**dict(a), "prediction": None if a.prediction is None
-                                       else list(a.prediction)}) for a in scene.agents]
+    """A validated scene's agents keep their numbers once read; a scene assembled by
+    `model_construct` (a plain list) is read every time, to the same decision."""
+    agents = [Agent.model_construct(**dict(a)) for a in scene.agents]
     unvalidated = Scene.model_construct(**{**dict(scene), "agents": agents})
     assert type(unvalidated.agents) is list
     keys = {"compute_ms"}
