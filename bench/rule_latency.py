@@ -7,9 +7,10 @@ Compute is `assess(scene)` on an already-validated scene (rollout, triggers, dec
 prompt). A validated scene keeps its agents' numbers once read (`proto.scene.agent_numbers`;
 the rule service reads them while parsing a request), so repeated calls time the core
 alone; one more column times parsing the scene's JSON with `Scene.model_validate_json` and
-assessing it, reading included: the whole work of a request but HTTP. The round trip is a keep-alive `http.client` connection POSTing the scene's JSON to a live
-`dual-aeb serve rule` process on 127.0.0.1, one request at a time: parsing, validation,
-compute and serialisation included. Scenes: `bench.scenes.road_scene` (15 steps of 0.2 s),
+assessing it, reading included: the whole work of a request but HTTP. The round trip is a
+keep-alive `http.client` connection POSTing the scene's JSON to a live `dual-aeb serve rule`
+process on 127.0.0.1, one request at a time: parsing, validation, compute and serialisation
+included. Scenes: `bench.scenes.road_scene` (15 steps of 0.2 s),
 half of the agents with a 6-point prediction; one column repeats compute with none. The
 compute cases alternate in rounds; a p50 is the median of the rounds' p50s.
 """

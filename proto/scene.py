@@ -79,10 +79,6 @@ class PredictedPose(StrictModel):
     heading: Heading
 
 
-_POSE = operator.itemgetter("t", "x", "y", "heading")
-_chain = itertools.chain.from_iterable
-
-
 class AgentAttributes(StrictModel):
     color: str | None = Field(None, max_length=32, description="used in the AEB-Prompt")
     label: str | None = Field(None, max_length=32,
@@ -118,6 +114,8 @@ class Agent(StrictModel):
 AGENT_STATE = ("x", "y", "heading", "speed", "acceleration", "yaw_rate", "length", "width")
 _STATE = operator.itemgetter(*AGENT_STATE)
 _PREDICTION = operator.itemgetter("prediction")
+_POSE = operator.itemgetter("t", "x", "y", "heading")
+_chain = itertools.chain.from_iterable
 
 
 class AgentNumbers(NamedTuple):

@@ -48,9 +48,8 @@ class PredictionGroup:
 
     members: np.ndarray  # (k,) agent indices
     stamps: np.ndarray  # (m,) [s] the predicted poses' times
-    poses: np.ndarray  # (k, m, 4) t, x, y, heading as the request gave them
-    xy: np.ndarray  # (m + 1, k, 2) positions at t = 0 then the poses', knot-major (as
-    #                 reductions over knots want)
+    knots: np.ndarray  # (m + 1, k, 3) x, y, heading at t = 0 then at the stamps, knot-major
+    #                    (as reductions over knots want); headings as given, not unwrapped
 
 
 @dataclass(frozen=True, slots=True)
@@ -130,10 +129,11 @@ def _prediction_groups(state: np.ndarray, numbers: AgentNumbers
 
 def _group(state: np.ndarray, members: np.ndarray, stamps: np.ndarray, poses: np.ndarray
            ) -> PredictionGroup:
-    xy = np.empty((1 + len(stamps), len(members), 2))
-    xy[0] = state[members, :2]
-    xy[1:] = poses[:, :, 1:3].transpose(1, 0, 2)
-    return PredictionGroup(members, stamps, poses, xy)
+    """A group from its members' poses (k, m, 4) t, x, y, heading."""
+    knots = np.empty((1 + len(stamps), len(members), 3))
+    knots[0] = state[members, :3]
+    knots[1:] = poses[:, :, 1:].transpose(1, 0, 2)
+    return PredictionGroup(members, stamps, knots)
 
 
 def reach_bounds(table: AgentTable, horizon: float) -> tuple[np.ndarray, np.ndarray]:
@@ -158,13 +158,13 @@ def reach_bounds(table: AgentTable, horizon: float) -> tuple[np.ndarray, np.ndar
         lo[turning] = xy[turning] - arc[turning, None]
         hi[turning] = xy[turning] + arc[turning, None]
     for group in table.groups:  # their knots' box, and the extrapolation past the last
-        knots = group.xy  # (m + 1, k, 2)
+        knots = group.knots  # (m + 1, k, 3); reduced whole: contiguous, that is cheaper
         t_last = float(group.stamps[-1])
         t_prev = float(group.stamps[-2]) if len(group.stamps) > 1 else 0.0
         extra = max(0.0, horizon - t_last) / (t_last - t_prev)
-        tip = knots[-1] + (knots[-1] - knots[-2]) * extra
-        lo[group.members] = np.minimum(knots.min(axis=0), tip)
-        hi[group.members] = np.maximum(knots.max(axis=0), tip)
+        tip = knots[-1, :, :2] + (knots[-1, :, :2] - knots[-2, :, :2]) * extra
+        lo[group.members] = np.minimum(knots.min(axis=0)[:, :2], tip)
+        hi[group.members] = np.maximum(knots.max(axis=0)[:, :2], tip)
     reach = 0.5 * np.hypot(s[:, StateIdx.LENGTH], s[:, StateIdx.WIDTH])[:, None]
     lo -= reach
     hi += reach
@@ -199,14 +199,11 @@ def _kinematic(state: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.nda
     return where, h0 + w * t
 
 
-def _interpolate(state: np.ndarray, group: PredictionGroup, rows: np.ndarray,
-                 times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Agents `rows` of a group (their `state` rows) -> centres x + iy and headings, each
-    (n_times, len(rows)): the knots (t = 0, then the predicted poses), headings unwrapped,
-    weighed onto the grid by `_weights` in one product."""
-    knots = np.empty((1 + len(group.stamps), len(rows), 3))  # x, y, heading
-    knots[0] = state[:, :3]
-    knots[1:] = group.poses[rows, :, 1:].transpose(1, 0, 2)
+def _interpolate(group: PredictionGroup, rows: np.ndarray, times: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Agents `rows` of a group -> centres x + iy and headings, each (n_times, len(rows)):
+    their knots, headings unwrapped, weighed onto the grid by `_weights` in one product."""
+    knots = group.knots[:, rows]  # (m + 1, len(rows), 3), a copy
     heading = knots[:, :, 2]
     turn = heading[1:] - heading[:-1]
     if np.abs(turn).max() > np.pi:  # unwrap: each turn the short way
@@ -247,8 +244,8 @@ def rollout_table(table: AgentTable, idcs: np.ndarray, times: np.ndarray) -> Age
         for g, group in enumerate(table.groups):
             slots = np.flatnonzero(group_of == g)
             if len(slots):
-                where[:, slots], heading[:, slots] = _interpolate(
-                    state[slots], group, row_of[slots], times)
+                where[:, slots], heading[:, slots] = _interpolate(group, row_of[slots],
+                                                                  times)
     return AgentRollout(where, heading, state[:, StateIdx.LENGTH:StateIdx.WIDTH + 1])
 
 
