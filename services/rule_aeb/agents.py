@@ -15,8 +15,8 @@ rolling it out, so that only the agents that can come near the ego are rolled ou
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
 from enum import IntEnum
+from typing import NamedTuple
 
 import numpy as np
 
@@ -25,8 +25,8 @@ from proto.scene import AGENT_STATE, AgentNumbers, agent_numbers
 
 from .arrays import as_complex, frozen
 
-__all__ = ["AgentRollout", "AgentTable", "pack_agents", "reach_bounds", "rollout_agents",
-           "rollout_table"]
+__all__ = ["AgentRollout", "AgentTable", "ReachBox", "pack_agents", "reach_bounds",
+           "rollout_agents", "rollout_table"]
 
 
 class StateIdx(IntEnum):
@@ -42,8 +42,7 @@ class StateIdx(IntEnum):
     WIDTH = AGENT_STATE.index("width")
 
 
-@dataclass(frozen=True, slots=True)
-class PredictionGroup:
+class PredictionGroup(NamedTuple):
     """Agents whose predictions share time stamps (a motion head gives all the same)."""
 
     members: np.ndarray  # (k,) agent indices
@@ -52,16 +51,14 @@ class PredictionGroup:
     #                    (as reductions over knots want); headings as given, not unwrapped
 
 
-@dataclass(frozen=True, slots=True)
-class AgentTable:
+class AgentTable(NamedTuple):
     state: np.ndarray  # (n_agents, 8) indexed by StateIdx
     groups: tuple[PredictionGroup, ...]
     group_of: np.ndarray  # (n_agents,) index into groups, -1 for kinematic agents
     row_of: np.ndarray  # (n_agents,) the agent's place in its group's members
 
 
-@dataclass(frozen=True, slots=True)
-class AgentRollout:
+class AgentRollout(NamedTuple):
     """Centres and headings on a time grid, time-major, the centres as complex numbers
     x + iy: every later step gathers over time, and turns positions into another frame,
     which for complex numbers is one product."""
@@ -136,42 +133,57 @@ def _group(state: np.ndarray, members: np.ndarray, stamps: np.ndarray, poses: np
     return PredictionGroup(members, stamps, knots)
 
 
-def reach_bounds(table: AgentTable, horizon: float) -> tuple[np.ndarray, np.ndarray]:
-    """A bounding box (lo, hi: (n_agents, 2)) that holds each agent's box over [0, horizon].
+class ReachBox(NamedTuple):
+    """Per agent, a box x +- half_x, y +- half_y (each (n_agents,)) that holds its box over
+    the whole rollout: centre and half sizes, as the broad phase compares them."""
+
+    x: np.ndarray
+    y: np.ndarray
+    half_x: np.ndarray
+    half_y: np.ndarray
+
+
+def reach_bounds(table: AgentTable, horizon: float) -> ReachBox:
+    """A box that holds each agent's box over [0, horizon].
 
     A kinematic agent going straight stays on the segment along its heading as long as the
     distance it could travel without braking; a turning one within that distance of where
     it is; a predicted one within its knots' box, grown by the last segment's extrapolation
-    past the last knot.
+    past the last knot. Written as one-dimensional operations on columns: on this machine a
+    broadcast two-dimensional numpy operation costs three or four one-dimensional ones.
     """
     s = table.state
-    # [m] a bound on the distance travelled: braking is ignored (looser for braking agents,
-    # and half the array operations of stopping them exactly)
-    accel = np.maximum(s[:, StateIdx.ACCEL], 0.0)
-    arc = horizon * (s[:, StateIdx.SPEED] + (0.5 * horizon) * accel)
-    xy = s[:, :2]
-    end = xy + arc[:, None] * np.cos(s[:, StateIdx.HEADING, None] - _QUARTER_TURN)  # (cos, sin)
-    lo = np.minimum(xy, end)  # straight paths: the segment's two ends bound it
-    hi = np.maximum(xy, end)
-    turning = s[:, StateIdx.YAW_RATE] != 0.0  # a turning path stays within `arc` of its start
-    if np.count_nonzero(turning):
-        lo[turning] = xy[turning] - arc[turning, None]
-        hi[turning] = xy[turning] + arc[turning, None]
+    half_t = 0.5 * horizon
+    # [m] half a bound on the distance travelled: braking is ignored (looser for braking
+    # agents, and half the array operations of stopping them exactly)
+    half_arc = half_t * (s[:, StateIdx.SPEED] + half_t * np.maximum(s[:, StateIdx.ACCEL], 0.0))
+    heading = s[:, StateIdx.HEADING]
+    dx = half_arc * np.cos(heading)  # straight paths: a segment, centred half-way along
+    dy = half_arc * np.sin(heading)
+    radius = 0.5 * np.hypot(s[:, StateIdx.LENGTH], s[:, StateIdx.WIDTH])
+    box = ReachBox(s[:, StateIdx.X] + dx, s[:, StateIdx.Y] + dy, np.abs(dx) + radius,
+                   np.abs(dy) + radius)
+    turning = (s[:, StateIdx.YAW_RATE] != 0.0).nonzero()[0]
+    if len(turning):  # a turning path stays within its length of its start
+        box.x[turning] = s[turning, StateIdx.X]
+        box.y[turning] = s[turning, StateIdx.Y]
+        box.half_x[turning] = box.half_y[turning] = 2.0 * half_arc[turning] + radius[turning]
     for group in table.groups:  # their knots' box, and the extrapolation past the last
         knots = group.knots  # (m + 1, k, 3); reduced whole: contiguous, that is cheaper
         t_last = float(group.stamps[-1])
         t_prev = float(group.stamps[-2]) if len(group.stamps) > 1 else 0.0
-        extra = max(0.0, horizon - t_last) / (t_last - t_prev)
-        tip = knots[-1, :, :2] + (knots[-1, :, :2] - knots[-2, :, :2]) * extra
-        lo[group.members] = np.minimum(knots.min(axis=0)[:, :2], tip)
-        hi[group.members] = np.maximum(knots.max(axis=0)[:, :2], tip)
-    reach = 0.5 * np.hypot(s[:, StateIdx.LENGTH], s[:, StateIdx.WIDTH])[:, None]
-    lo -= reach
-    hi += reach
-    return lo, hi
-
-
-_QUARTER_TURN = np.array([0.0, 0.5 * np.pi])  # cos(h - this) = (cos h, sin h)
+        last = knots[-1]
+        tip = last + (last - knots[-2]) * (max(0.0, horizon - t_last) / (t_last - t_prev))
+        lo = np.minimum(knots.min(axis=0), tip)  # (k, 3)
+        hi = np.maximum(knots.max(axis=0), tip)
+        mid, half = (lo + hi) * 0.5, (hi - lo) * 0.5
+        members = group.members
+        grown = radius[members]
+        box.x[members] = mid[:, 0]
+        box.y[members] = mid[:, 1]
+        box.half_x[members] = half[:, 0] + grown
+        box.half_y[members] = half[:, 1] + grown
+    return box
 
 
 def _stop_time(v0: np.ndarray, a: np.ndarray) -> np.ndarray:
@@ -186,6 +198,15 @@ def _kinematic(state: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.nda
     """state (n, >= 6) by StateIdx -> centres x + iy and headings, each (n_times, n)."""
     start = as_complex(state[:, :2])
     h0, v0, a, w = state[:, 2], state[:, 3], state[:, 4], state[:, 5]
+    if not (np.count_nonzero(w) or np.count_nonzero(a < -1e-6)):
+        # none turns or stops: quadratic paths, one product with a cached basis in time
+        u = np.exp(1j * h0)
+        coefficients = np.empty((3, len(state)), dtype=np.complex128)
+        coefficients[0] = start
+        np.multiply(v0, u, out=coefficients[1])
+        np.multiply(a, u, out=coefficients[2])
+        return (_quadratic_basis(times.tobytes()) @ coefficients,
+                np.repeat(h0[None], len(times), axis=0))
     t = times[:, None]
     t_eff = np.minimum(t, _stop_time(v0, a))  # (n_times, n) time spent moving
     arc = v0 * t_eff + 0.5 * a * t_eff**2  # distance along the path since t = 0
@@ -197,6 +218,13 @@ def _kinematic(state: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.nda
     else:  # straight lines: the travelled arc along a fixed heading
         where = start + arc * np.exp(1j * h0)
     return where, h0 + w * t
+
+
+@functools.lru_cache(maxsize=64)
+def _quadratic_basis(times: bytes) -> np.ndarray:
+    """(n_times, 3) complex 1, t, t^2 / 2: start + v0 t u + a t^2 / 2 u as one product."""
+    t = np.frombuffer(times)
+    return frozen(np.stack((np.ones_like(t), t, 0.5 * t * t), axis=-1).astype(np.complex128))[0]
 
 
 def _interpolate(group: PredictionGroup, rows: np.ndarray, times: np.ndarray

@@ -18,7 +18,7 @@ order in the request, so the same scene always gives the same decision.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import shapely
@@ -38,8 +38,7 @@ _DEFAULT_CONFIG = RuleConfig()
 _RULE_ORDER = {"collision": 0, "ttc": 1, "drivable_area": 2, "warning_ttc": 3}
 
 
-@dataclass(frozen=True, order=True)
-class _Candidate:
+class _Candidate(NamedTuple):
     infraction_time: float
     rule_rank: int
     agent_index: int

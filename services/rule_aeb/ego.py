@@ -22,7 +22,7 @@ import bisect
 import functools
 import itertools
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -33,8 +33,7 @@ from .config import RuleConfig
 
 __all__ = ["EgoRollout", "rollout_ego", "time_grid"]
 
-@dataclass(frozen=True)
-class EgoRollout:
+class EgoRollout(NamedTuple):
     poses: np.ndarray  # (n_steps + 1, 3) box-centre x, y, heading at t = 0, dt, ..., horizon
     speeds: np.ndarray  # (n_steps + 1,) [m/s]
     times: np.ndarray  # (n_steps + 1,) [s]

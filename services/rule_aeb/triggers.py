@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import shapely
@@ -43,8 +43,7 @@ _REFINE_SAMPLES = 16  # contact time resolution within a step: dt / 16
 TOUCH = 1e-8  # [m] slack of the pre-filters, above the separating-axis test's 1e-9 tolerance
 
 
-@dataclass(frozen=True)
-class Triggers:
+class Triggers(NamedTuple):
     collision: np.ndarray  # (n_agents, n_steps + 1) bool, C_t per agent
     ttc: np.ndarray  # (n_agents, n_steps + 1) [s] TTC_t per agent, inf when none
     contact_time: np.ndarray  # (n_agents,) [s] first contact, refined within its step; inf
@@ -59,16 +58,18 @@ def n_offsets(config: RuleConfig) -> int:
 
 
 def _from_behind(ego_pose: np.ndarray, agent_xy: np.ndarray, rear_angle: float) -> np.ndarray:
-    """True for agents whose centre now lies beyond `rear_angle` [rad] of the ego's heading.
+    """True for agents whose centre now lies beyond `rear_angle` [rad] of the ego's heading:
+    their offset's component along the heading is below cos(rear_angle) times its length.
 
-    An agent centred on the ego's centre has no bearing and is never "behind": it is a
-    contact now (without the guard, the signed zeros of the rotated gap gave it a bearing
-    of pi for some headings).
+    An agent centred on the ego's centre (no offset, so no bearing) is never "behind": it
+    is a contact now. With `rear_angle` = pi nothing is behind.
     """
-    heading = ego_pose[PoseIdx.HEADING]
-    gap = as_complex(agent_xy - ego_pose[:PoseIdx.HEADING])
-    seen = gap * complex(math.cos(heading), -math.sin(heading))  # in the ego's frame
-    return (np.abs(np.arctan2(seen.imag, seen.real)) > rear_angle) & (gap != 0)
+    if rear_angle >= math.pi:
+        return np.zeros(len(agent_xy), dtype=bool)
+    heading = float(ego_pose[PoseIdx.HEADING])
+    gap = as_complex(agent_xy) - complex(ego_pose[PoseIdx.X], ego_pose[PoseIdx.Y])
+    along = (gap * complex(math.cos(heading), -math.sin(heading))).real
+    return along < math.cos(rear_angle) * np.abs(gap)
 
 
 def _refine(ego: EgoRollout, agents: AgentRollout, agent_idcs: np.ndarray, step: int
@@ -109,57 +110,59 @@ def _offroad(agents: AgentRollout, idcs: np.ndarray, area: shapely.Geometry) -> 
     return ~shapely.intersects(hulls, area)
 
 
-@dataclass(frozen=True)
-class EgoSweep:
+class EgoSweep(NamedTuple):
     """The ego at each step t projected at constant velocity by offsets d = j dt (j = 0:
     the step's own pose), as distances along its heading. Built once per assessment, shared
     by both phases."""
 
-    valid: np.ndarray  # (n_steps, n_off + 1) bool: offsets j >= 1 only while moving
     offsets: np.ndarray  # (n_off + 1,) [s]
     later: np.ndarray  # (n_steps, n_off + 1) index of time t + d on the agents' grid
     step_of: np.ndarray  # (n_steps * (n_off + 1),) the step k of a flat (k, j) index
     offset_of: np.ndarray  # (n_steps * (n_off + 1),) the offset index j of it
     frame: np.ndarray  # (n_steps, 1, 1) complex exp(-i heading): world -> step frame
-    shift: np.ndarray  # (n_steps, n_off + 1, 1) complex: the projected centre, turned
+    shift: np.ndarray  # (n_steps, n_off + 1, 1) complex: the projected centre, turned; real
+    #                    +inf for offsets j >= 1 of a stopped step (no projection: nothing
+    #                    is near it), so that the bounding circles drop those pairs
     half_size: np.ndarray  # (2,) [m] the ego's half length and half width
     radius: float  # [m] the ego's bounding circle
-    lo: np.ndarray  # (2,) bounding box of all valid projected centres
-    hi: np.ndarray  # (2,)
+    box: tuple[float, float, float, float]  # centre x, y and half sizes of the box that
+    #                                         holds every valid projected centre
 
 
 @functools.lru_cache(maxsize=64)
 def _offset_grid(n_steps: int, n_off1: int, dt: float) -> tuple[np.ndarray, ...]:
-    """offsets (n_off1,) [s], offset 0's mask, the index k + j (n_steps, n_off1), and k and j
-    of each flat index of that grid; read-only, shared by every assessment with this grid."""
+    """offsets (n_off1,) [s], the index k + j (n_steps, n_off1), and k and j of each flat
+    index of that grid; read-only, shared by every assessment with this grid."""
     offsets = dt * np.arange(n_off1)
     step_of, offset_of = np.divmod(np.arange(n_steps * n_off1), n_off1)
     later = step_of + offset_of
-    return frozen(offsets, offsets == 0.0, later.reshape(n_steps, n_off1), step_of, offset_of)
+    return frozen(offsets, later.reshape(n_steps, n_off1), step_of, offset_of)
 
 
 def sweep_ego(ego: EgoRollout, config: RuleConfig) -> EgoSweep:
     """The constant-velocity projections of every step, and the box that holds them."""
-    n_steps = len(ego.times)
     n_off1 = n_offsets(config) + 1
-    offsets, at_once, later, step_of, offset_of = _offset_grid(n_steps, n_off1, config.dt)
+    offsets, later, step_of, offset_of = _offset_grid(len(ego.times), n_off1, config.dt)
     moving = ego.speeds >= config.stopped_speed
-    advance = ego.speeds[:, None] * offsets  # (n_steps, n_off + 1) [m]
-    valid = moving[:, None] | at_once  # j = 0 (C_t) is tested even when stopped
-    # projections are straight: the step poses and their farthest valid ends bound them
-    xy = ego.poses[:, :2]
-    ends = xy + (advance[:, -1] * moving)[:, None] * ego.direction
-    x_min, y_min, x_max, y_max = ego.box
-    lo = np.minimum.reduce(ends, axis=0)
-    hi = np.maximum.reduce(ends, axis=0)
+    advance = np.multiply.outer(ego.speeds, offsets)  # (n_steps, n_off + 1) [m]
     # rows of the ego's table hold x, y and cos, sin side by side: complex views of them;
     # a world point w is at w * frame - shift in the frame of step k projected by offset j
-    frame = as_complex(ego.direction).conj()[:, None]  # (n_steps, 1)
-    shift = as_complex(xy)[:, None] * frame + advance
-    return EgoSweep(valid, offsets, later, step_of, offset_of, frame[:, :, None],
-                    shift[:, :, None], np.array((0.5 * ego.length, 0.5 * ego.width)),
+    xy = as_complex(ego.poses[:, :2])
+    direction = as_complex(ego.direction)
+    # projections are straight: the step poses and their farthest valid ends bound them
+    ends = xy + (advance[:, -1] * moving) * direction
+    x_min, y_min, x_max, y_max = ego.box
+    x_min, x_max = min(x_min, float(ends.real.min())), max(x_max, float(ends.real.max()))
+    y_min, y_max = min(y_min, float(ends.imag.min())), max(y_max, float(ends.imag.max()))
+    if np.count_nonzero(moving) < len(moving):  # j = 0 (C_t) is tested even when stopped
+        advance[~moving, 1:] = np.inf
+    frame = direction.conj()[:, None]  # (n_steps, 1)
+    shift = (xy * frame[:, 0])[:, None] + advance
+    return EgoSweep(offsets, later, step_of, offset_of, frame[:, :, None], shift[:, :, None],
+                    np.array((0.5 * ego.length, 0.5 * ego.width)),
                     0.5 * math.hypot(ego.length, ego.width),
-                    np.minimum(lo, (x_min, y_min)), np.maximum(hi, (x_max, y_max)))
+                    (0.5 * (x_min + x_max), 0.5 * (y_min + y_max), 0.5 * (x_max - x_min),
+                     0.5 * (y_max - y_min)))
 
 
 def nearby_agents(ego: EgoRollout, sweep: EgoSweep, table: AgentTable,
@@ -173,12 +176,12 @@ def nearby_agents(ego: EgoRollout, sweep: EgoSweep, table: AgentTable,
     if len(table.state) == 0:
         return np.zeros(0, dtype=int)
     margin = sweep.radius + TOUCH  # touching counts: keep exact contacts out of rounding
-    a_lo, a_hi = reach_bounds(table, float(ego.times[-1] + sweep.offsets[-1]))
-    near = (a_lo <= sweep.hi + margin) & (a_hi >= sweep.lo - margin)  # (n, 2)
-    idcs = np.flatnonzero(near[:, 0] & near[:, 1])
-    behind = _from_behind(ego.poses[0], table.state[idcs, :2],
-                          math.radians(config.rear_angle_deg))
-    return idcs[~behind]
+    box = reach_bounds(table, float(ego.times[-1]) + float(sweep.offsets[-1]))
+    x, y, half_x, half_y = sweep.box
+    near = np.abs(box.x - x) <= box.half_x + (half_x + margin)
+    near &= np.abs(box.y - y) <= box.half_y + (half_y + margin)
+    near &= ~_from_behind(ego.poses[0], table.state[:, :2], math.radians(config.rear_angle_deg))
+    return near.nonzero()[0]
 
 
 @functools.lru_cache(maxsize=128)
@@ -210,7 +213,7 @@ def evaluate_triggers(ego: EgoRollout, sweep: EgoSweep, agents: AgentRollout,
     # bounding circles, grown by the contact tolerance so that boxes touching exactly are
     # decided by the separating-axis test (which counts them), not by rounding here
     reach = np.hypot(half_sizes[:, 0], half_sizes[:, 1]) + (sweep.radius + TOUCH)
-    pairs = np.flatnonzero((np.abs(rel) <= reach) & sweep.valid[:, :, None])
+    pairs = (np.abs(rel) <= reach).ravel().nonzero()[0]
     if len(pairs) == 0:
         return Triggers(*_no_hits(n_agents, n_steps), off_area, hit=False)
     kj, ai = np.divmod(pairs, n_agents)

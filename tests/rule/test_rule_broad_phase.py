@@ -27,7 +27,10 @@ def test_reach_bounds_hold_every_rolled_out_box(agents: tuple, horizon: float) -
     times = np.linspace(0.0, horizon, 47)
     roll = rollout_table(table, np.arange(len(agents)), times)
     corners = box_corners(roll.poses, roll.length[:, None], roll.width[:, None])
-    lo, hi = reach_bounds(table, horizon)
+    box = reach_bounds(table, horizon)
+    lo = np.stack((box.x - box.half_x, box.y - box.half_y), axis=-1)
+    hi = np.stack((box.x + box.half_x, box.y + box.half_y), axis=-1)
+    assert np.all(box.half_x >= 0) and np.all(box.half_y >= 0)
     assert np.all(corners.min(axis=(1, 2)) >= lo - 1e-6)
     assert np.all(corners.max(axis=(1, 2)) <= hi + 1e-6)
 
