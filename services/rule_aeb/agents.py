@@ -53,9 +53,7 @@ class PredictionGroup(NamedTuple):
 
 class AgentTable(NamedTuple):
     state: np.ndarray  # (n_agents, 8) indexed by StateIdx
-    groups: tuple[PredictionGroup, ...]
-    group_of: np.ndarray  # (n_agents,) index into groups, -1 for kinematic agents
-    row_of: np.ndarray  # (n_agents,) the agent's place in its group's members
+    groups: tuple[PredictionGroup, ...]  # the predicted agents, members in ascending order
 
 
 class AgentRollout(NamedTuple):
@@ -88,21 +86,8 @@ def pack_agents(agents: list[Agent]) -> AgentTable:
     numbers = agent_numbers(agents)
     state = np.frombuffer(numbers.state).reshape(n, len(AGENT_STATE))
     if not numbers.predicted:
-        return AgentTable(state, *_no_predictions(n))
-    group_of = np.full(n, -1)
-    row_of = np.zeros(n, dtype=int)
-    groups = _prediction_groups(state, numbers)
-    for g, group in enumerate(groups):
-        group_of[group.members] = g
-        row_of[group.members] = np.arange(len(group.members))
-    return AgentTable(state, groups, group_of, row_of)
-
-
-@functools.lru_cache(maxsize=64)
-def _no_predictions(n: int) -> tuple[tuple[()], np.ndarray, np.ndarray]:
-    """groups, group_of, row_of of a table without predictions (read-only)."""
-    group_of, row_of = frozen(np.full(n, -1), np.zeros(n, dtype=int))
-    return (), group_of, row_of
+        return AgentTable(state, ())
+    return AgentTable(state, _prediction_groups(state, numbers))
 
 
 def _prediction_groups(state: np.ndarray, numbers: AgentNumbers
@@ -110,11 +95,12 @@ def _prediction_groups(state: np.ndarray, numbers: AgentNumbers
     """The predicted agents grouped by their time stamps."""
     flat = np.frombuffer(numbers.poses).reshape(-1, 4)  # (total, 4) t, x, y, heading
     members, counts = numbers.predicted, numbers.counts
-    if min(counts) == max(counts):
+    if counts.count(counts[0]) == len(counts):
         rows = flat.reshape(len(members), counts[0], 4)
         stamps = rows[0, :, 0]
-        if (rows[:, :, 0] == stamps).all():  # the common case: shared time stamps
-            return (_group(state, np.array(members), stamps, rows),)
+        # the common case: shared time stamps (compared as bytes: a third of the numpy way)
+        if flat[:, 0].tobytes() == stamps.tobytes() * len(members):
+            return (_group(state, np.fromiter(members, np.intp, len(members)), stamps, rows),)
     by_stamps: dict[bytes, list[int]] = {}
     starts = np.cumsum([0, *counts]).tolist()
     for k in range(len(members)):  # only for predictions with different time stamps
@@ -128,7 +114,7 @@ def _group(state: np.ndarray, members: np.ndarray, stamps: np.ndarray, poses: np
            ) -> PredictionGroup:
     """A group from its members' poses (k, m, 4) t, x, y, heading."""
     knots = np.empty((1 + len(stamps), len(members), 3))
-    knots[0] = state[members, :3]
+    knots[0] = state.take(members, axis=0)[:, :3]  # take: a third of state[members, :3]
     knots[1:] = poses[:, :, 1:].transpose(1, 0, 2)
     return PredictionGroup(members, stamps, knots)
 
@@ -267,13 +253,11 @@ def rollout_table(table: AgentTable, idcs: np.ndarray, times: np.ndarray) -> Age
     """
     state = table.state[idcs]
     where, heading = _kinematic(state, times)
-    if table.groups:
-        group_of, row_of = table.group_of[idcs], table.row_of[idcs]
-        for g, group in enumerate(table.groups):
-            slots = np.flatnonzero(group_of == g)
-            if len(slots):
-                where[:, slots], heading[:, slots] = _interpolate(group, row_of[slots],
-                                                                  times)
+    for group in table.groups:  # members ascend: a search finds which agents are in it
+        rows = group.members.searchsorted(idcs)
+        slots = (group.members.take(rows, mode="clip") == idcs).nonzero()[0]
+        if len(slots):
+            where[:, slots], heading[:, slots] = _interpolate(group, rows[slots], times)
     return AgentRollout(where, heading, state[:, StateIdx.LENGTH:StateIdx.WIDTH + 1])
 
 
