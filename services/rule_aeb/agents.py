@@ -251,6 +251,8 @@ def rollout_table(table: AgentTable, idcs: np.ndarray, times: np.ndarray) -> Age
     Every agent is rolled out kinematically (one batch, cheaper than selecting who needs
     it), then the predicted ones are overwritten by their predictions, group by group.
     """
+    if len(idcs) == 0:
+        return _no_agents(len(times))
     state = table.state[idcs]
     where, heading = _kinematic(state, times)
     for group in table.groups:  # members ascend: a search finds which agents are in it
@@ -259,6 +261,13 @@ def rollout_table(table: AgentTable, idcs: np.ndarray, times: np.ndarray) -> Age
         if len(slots):
             where[:, slots], heading[:, slots] = _interpolate(group, rows[slots], times)
     return AgentRollout(where, heading, state[:, StateIdx.LENGTH:StateIdx.WIDTH + 1])
+
+
+@functools.lru_cache(maxsize=64)
+def _no_agents(n_times: int) -> AgentRollout:
+    """The rollout of no agents (read-only): nothing near the ego is the common case."""
+    return AgentRollout(*frozen(np.zeros((n_times, 0), dtype=np.complex128),
+                                np.zeros((n_times, 0)), np.zeros((0, 2))))
 
 
 def rollout_agents(agents: list[Agent], times: np.ndarray) -> AgentRollout:

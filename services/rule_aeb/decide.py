@@ -85,14 +85,14 @@ def assess(scene: Scene, config: RuleConfig | None = None) -> RuleDecision:
     start = time.perf_counter()
     config = (config or _DEFAULT_CONFIG).with_params(scene.params)
     ego = rollout_ego(scene, config)
-    grid = time_grid(config.n_steps + n_offsets(config), config.dt)
+    grid = time_grid(len(ego.times) - 1 + n_offsets(config), config.dt)
     sweep = sweep_ego(ego, config)
     table = pack_agents(scene.agents)
     nearby = nearby_agents(ego, sweep, table, config)  # (m,) indices into scene.agents
     area = drivable_area(scene)
     trig = evaluate_triggers(ego, sweep, rollout_table(table, nearby, grid), config, area)
 
-    exit_steps = np.flatnonzero(trig.off_area_steps)
+    exit_steps = trig.off_area_steps.nonzero()[0]
     exit_time = float(ego.times[exit_steps[0]]) if len(exit_steps) else None
     trigger: _Candidate | None = None
     step_trigger = None

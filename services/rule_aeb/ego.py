@@ -41,6 +41,8 @@ class EgoRollout(NamedTuple):
     width: float
     direction: np.ndarray  # (n_steps + 1, 2) cos, sin of the heading, for the box tests
     box: tuple[float, float, float, float]  # x_min, y_min, x_max, y_max of the centres
+    rows: list[tuple[float, ...]]  # per step x, y, heading, cos, sin, speed as Python
+    #                                floats, for scalar code that reads a handful of them
 
 
 _EXTENSION_SEGMENTS = 3  # path continued past the plan's end, for the lookahead
@@ -200,7 +202,7 @@ def rollout_ego(scene: Scene, config: RuleConfig) -> EgoRollout:
     table = floats(itertools.chain.from_iterable(rows), 6 * (n + 1)).reshape(n + 1, 6)
     return EgoRollout(poses=table[:, :3], speeds=table[:, 5], times=time_grid(n, dt),
                       length=ego.length, width=ego.width, direction=table[:, 3:5],
-                      box=(min(xs_c), min(ys_c), max(xs_c), max(ys_c)))
+                      box=(min(xs_c), min(ys_c), max(xs_c), max(ys_c)), rows=rows)
 
 
 @functools.lru_cache(maxsize=64)

@@ -31,7 +31,7 @@ import numpy as np
 import shapely
 
 from .agents import AgentRollout, AgentTable, reach_bounds
-from .arrays import as_complex, frozen
+from .arrays import as_complex, as_pairs, frozen, windows
 from .config import RuleConfig
 from .ego import EgoRollout
 from .geometry import PoseIdx, box_corners, boxes_overlap, overlap_in_frame
@@ -53,8 +53,12 @@ class Triggers(NamedTuple):
 
 def n_offsets(config: RuleConfig) -> int:
     """Number of projection offsets d = j dt (j >= 1) strictly below the larger TTC bound."""
-    limit = max(config.ttc_threshold, config.warning_ttc)
-    return max(0, math.ceil(limit / config.dt - 1e-9) - 1)
+    return _n_offsets(max(config.ttc_threshold, config.warning_ttc), config.dt)
+
+
+@functools.lru_cache(maxsize=64)
+def _n_offsets(limit: float, dt: float) -> int:
+    return max(0, math.ceil(limit / dt - 1e-9) - 1)
 
 
 def _from_behind(ego_pose: np.ndarray, agent_xy: np.ndarray, rear_angle: float) -> np.ndarray:
@@ -116,7 +120,6 @@ class EgoSweep(NamedTuple):
     by both phases."""
 
     offsets: np.ndarray  # (n_off + 1,) [s]
-    later: np.ndarray  # (n_steps, n_off + 1) index of time t + d on the agents' grid
     step_of: np.ndarray  # (n_steps * (n_off + 1),) the step k of a flat (k, j) index
     offset_of: np.ndarray  # (n_steps * (n_off + 1),) the offset index j of it
     frame: np.ndarray  # (n_steps, 1, 1) complex exp(-i heading): world -> step frame
@@ -131,34 +134,44 @@ class EgoSweep(NamedTuple):
 
 @functools.lru_cache(maxsize=64)
 def _offset_grid(n_steps: int, n_off1: int, dt: float) -> tuple[np.ndarray, ...]:
-    """offsets (n_off1,) [s], the index k + j (n_steps, n_off1), and k and j of each flat
-    index of that grid; read-only, shared by every assessment with this grid."""
+    """offsets (n_off1,) [s], and the step k and the offset j of each flat index of the
+    (n_steps, n_off1) grid; read-only, shared by every assessment with this grid."""
     offsets = dt * np.arange(n_off1)
-    step_of, offset_of = np.divmod(np.arange(n_steps * n_off1), n_off1)
-    later = step_of + offset_of
-    return frozen(offsets, later.reshape(n_steps, n_off1), step_of, offset_of)
+    return frozen(offsets, *np.divmod(np.arange(n_steps * n_off1), n_off1))
 
 
 def sweep_ego(ego: EgoRollout, config: RuleConfig) -> EgoSweep:
     """The constant-velocity projections of every step, and the box that holds them."""
     n_off1 = n_offsets(config) + 1
-    offsets, later, step_of, offset_of = _offset_grid(len(ego.times), n_off1, config.dt)
-    moving = ego.speeds >= config.stopped_speed
+    offsets, step_of, offset_of = _offset_grid(len(ego.times), n_off1, config.dt)
     advance = np.multiply.outer(ego.speeds, offsets)  # (n_steps, n_off + 1) [m]
+    # projections are straight: the step poses and their farthest valid ends bound them;
+    # sixteen steps of six floats, cheaper in Python than in numpy calls
+    reach, stopped_speed = float(offsets[-1]), config.stopped_speed
+    x_min, y_min, x_max, y_max = ego.box
+    stopped = []
+    for k, (x, y, _, cos, sin, speed) in enumerate(ego.rows):
+        if speed < stopped_speed:
+            stopped.append(k)
+            continue
+        end_x, end_y = x + (speed * reach) * cos, y + (speed * reach) * sin
+        if end_x < x_min:
+            x_min = end_x
+        elif end_x > x_max:
+            x_max = end_x
+        if end_y < y_min:
+            y_min = end_y
+        elif end_y > y_max:
+            y_max = end_y
+    if stopped:  # j = 0 (C_t) is tested even when stopped
+        advance[stopped, 1:] = np.inf
     # rows of the ego's table hold x, y and cos, sin side by side: complex views of them;
     # a world point w is at w * frame - shift in the frame of step k projected by offset j
     xy = as_complex(ego.poses[:, :2])
     direction = as_complex(ego.direction)
-    # projections are straight: the step poses and their farthest valid ends bound them
-    ends = xy + (advance[:, -1] * moving) * direction
-    x_min, y_min, x_max, y_max = ego.box
-    x_min, x_max = min(x_min, float(ends.real.min())), max(x_max, float(ends.real.max()))
-    y_min, y_max = min(y_min, float(ends.imag.min())), max(y_max, float(ends.imag.max()))
-    if np.count_nonzero(moving) < len(moving):  # j = 0 (C_t) is tested even when stopped
-        advance[~moving, 1:] = np.inf
     frame = direction.conj()[:, None]  # (n_steps, 1)
     shift = (xy * frame[:, 0])[:, None] + advance
-    return EgoSweep(offsets, later, step_of, offset_of, frame[:, :, None], shift[:, :, None],
+    return EgoSweep(offsets, step_of, offset_of, frame[:, :, None], shift[:, :, None],
                     np.array((0.5 * ego.length, 0.5 * ego.width)),
                     0.5 * math.hypot(ego.length, ego.width),
                     (0.5 * (x_min + x_max), 0.5 * (y_min + y_max), 0.5 * (x_max - x_min),
@@ -207,12 +220,13 @@ def evaluate_triggers(ego: EgoRollout, sweep: EgoSweep, agents: AgentRollout,
     off_area = _off_area(ego, area)
     if n_agents == 0:
         return Triggers(*_no_hits(n_agents, n_steps), off_area, hit=False)
-    # the agent's centre in the projected ego's frame, (n_steps, n_off1, n_agents)
-    rel = agents.where[sweep.later] * sweep.frame - sweep.shift
-    half_sizes = 0.5 * agents.sizes  # (n_agents, 2) half length, half width
+    # the agent's centre in the projected ego's frame, (n_steps, n_off1, n_agents): at
+    # offset j of step k, the agent at time k + j
+    rel = windows(agents.where, len(sweep.offsets)) * sweep.frame - sweep.shift
+    half_sizes = 0.5 * as_complex(agents.sizes)  # (n_agents,) half length + i half width
     # bounding circles, grown by the contact tolerance so that boxes touching exactly are
     # decided by the separating-axis test (which counts them), not by rounding here
-    reach = np.hypot(half_sizes[:, 0], half_sizes[:, 1]) + (sweep.radius + TOUCH)
+    reach = np.abs(half_sizes) + (sweep.radius + TOUCH)
     pairs = (np.abs(rel) <= reach).ravel().nonzero()[0]
     if len(pairs) == 0:
         return Triggers(*_no_hits(n_agents, n_steps), off_area, hit=False)
@@ -220,7 +234,7 @@ def evaluate_triggers(ego: EgoRollout, sweep: EgoSweep, agents: AgentRollout,
     ki, ji = sweep.step_of[kj], sweep.offset_of[kj]
     turn = agents.heading[ki + ji, ai] - ego.poses[ki, 2]  # the agent's heading, that frame
     hit = overlap_in_frame(rel.ravel()[pairs], np.exp(1j * turn), sweep.half_size,
-                           half_sizes[ai])
+                           as_pairs(half_sizes[ai]))
     if not np.count_nonzero(hit):
         return Triggers(*_no_hits(n_agents, n_steps), off_area, hit=False)
     collision = np.zeros((n_agents, n_steps), dtype=bool)
