@@ -15,7 +15,6 @@ rolling it out, so that only the agents that can come near the ego are rolled ou
 from __future__ import annotations
 
 import functools
-from enum import IntEnum
 from typing import NamedTuple
 
 import numpy as np
@@ -29,8 +28,9 @@ __all__ = ["AgentRollout", "AgentTable", "ReachBox", "pack_agents", "reach_bound
            "rollout_agents", "rollout_table"]
 
 
-class StateIdx(IntEnum):
-    """Columns of the agents' state rows, in `proto.scene.AGENT_STATE` order."""
+class StateIdx:
+    """Columns of the agents' state rows, in `proto.scene.AGENT_STATE` order (plain ints:
+    indexing with an IntEnum member costs a thousand instructions more, ten times a call)."""
 
     X = AGENT_STATE.index("x")
     Y = AGENT_STATE.index("y")
@@ -165,10 +165,10 @@ def reach_bounds(table: AgentTable, horizon: float) -> ReachBox:
         mid, half = (lo + hi) * 0.5, (hi - lo) * 0.5
         members = group.members
         grown = radius[members]
-        box.x[members] = mid[:, 0]
-        box.y[members] = mid[:, 1]
-        box.half_x[members] = half[:, 0] + grown
-        box.half_y[members] = half[:, 1] + grown
+        box.x.put(members, mid[:, 0])  # put: a fifth cheaper than box.x[members] = ...
+        box.y.put(members, mid[:, 1])
+        box.half_x.put(members, half[:, 0] + grown)
+        box.half_y.put(members, half[:, 1] + grown)
     return box
 
 

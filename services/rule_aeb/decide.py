@@ -35,6 +35,7 @@ from .triggers import Triggers, evaluate_triggers, n_offsets, nearby_agents, swe
 __all__ = ["assess", "drivable_area"]
 
 _DEFAULT_CONFIG = RuleConfig()
+_NO_REASON = Reason(rule="none")  # frozen: one for every decision on which nothing fired
 _RULE_ORDER = {"collision": 0, "ttc": 1, "drivable_area": 2, "warning_ttc": 3}
 
 
@@ -123,7 +124,7 @@ def assess(scene: Scene, config: RuleConfig | None = None) -> RuleDecision:
     agent = (scene.agents[int(nearby[chosen.agent_index])]
              if chosen and chosen.agent_index >= 0 else None)
     if chosen is None:
-        reason = Reason(rule="none")
+        reason = _NO_REASON
     else:
         reason = Reason(rule=chosen.rule, agent_id=agent.id if agent else None,
                         step_time=round(float(ego.times[chosen.step]), 6),

@@ -12,8 +12,6 @@ alone took 0.76 ms, beyond the whole 0.3 ms budget. Shapely does the arbitrary p
 
 from __future__ import annotations
 
-from enum import IntEnum
-
 import numpy as np
 
 from .arrays import as_complex, as_pairs
@@ -21,7 +19,9 @@ from .arrays import as_complex, as_pairs
 __all__ = ["PoseIdx", "box_corners", "boxes_overlap", "overlap_in_frame"]
 
 
-class PoseIdx(IntEnum):
+class PoseIdx:
+    """Columns of a pose (plain ints, as `agents.StateIdx`)."""
+
     X = 0
     Y = 1
     HEADING = 2
