@@ -75,24 +75,28 @@ def _planned_path(scene: Scene, half_wheelbase: float) -> tuple[list[float], lis
     Plain Python: a plan has a handful of points, for which numpy's per-call cost dominates.
     """
     ego = scene.ego
-    cx = [ego.x] + [p.x for p in scene.plan]
-    cy = [ego.y] + [p.y for p in scene.plan]
-    times = [0.0] + [p.t for p in scene.plan]
+    plan = scene.plan
+    cx = [ego.x, *[p.x for p in plan]]
+    cy = [ego.y, *[p.y for p in plan]]
+    times = [0.0, *[p.t for p in plan]]
     _extend(cx, cy)
     # tangent heading at each point: the ego's own, then each arriving segment's (or the
     # previous heading where the plan stands still)
     heading = ego.heading
-    xs = [cx[0] - half_wheelbase * math.cos(heading)]
-    ys = [cy[0] - half_wheelbase * math.sin(heading)]
-    for i in range(1, len(cx)):
-        dx, dy = cx[i] - cx[i - 1], cy[i] - cy[i - 1]
+    cos, sin, atan2, hypot = math.cos, math.sin, math.atan2, math.hypot
+    xs = [cx[0] - half_wheelbase * cos(heading)]
+    ys = [cy[0] - half_wheelbase * sin(heading)]
+    for x0, y0, x1, y1 in zip(cx, cy, cx[1:], cy[1:], strict=False):
+        dx, dy = x1 - x0, y1 - y0
         if dx * dx + dy * dy > 1e-12:
-            heading = math.atan2(dy, dx)
-        xs.append(cx[i] - half_wheelbase * math.cos(heading))
-        ys.append(cy[i] - half_wheelbase * math.sin(heading))
+            heading = atan2(dy, dx)
+        xs.append(x1 - half_wheelbase * cos(heading))
+        ys.append(y1 - half_wheelbase * sin(heading))
     arc = [0.0]
-    for i in range(1, len(xs)):
-        arc.append(arc[-1] + math.hypot(xs[i] - xs[i - 1], ys[i] - ys[i - 1]))
+    total = 0.0
+    for x0, y0, x1, y1 in zip(xs, ys, xs[1:], ys[1:], strict=False):
+        total += hypot(x1 - x0, y1 - y0)
+        arc.append(total)
     return xs, ys, arc, times
 
 
@@ -111,13 +115,16 @@ def _end_direction(xs: list[float], ys: list[float], arc: list[float]) -> tuple[
 def _reference(arc: list[float], times: list[float], n: int, dt: float
                ) -> tuple[list[float], list[float]]:
     """Planned arc position and speed at t = 0, dt, ..., n dt (straight on past the end)."""
-    seg_v = [(arc[i + 1] - arc[i]) / (times[i + 1] - times[i]) for i in range(len(arc) - 1)]
+    seg_v = [(s1 - s0) / (t1 - t0)
+             for s0, s1, t0, t1 in zip(arc, arc[1:], times, times[1:], strict=False)]
     s_ref, v_ref = [], []
-    k = 0
+    k, last = 0, len(seg_v) - 1
+    next_time = times[1] if last else math.inf
     for step in range(n + 1):
         t = step * dt
-        while k + 1 < len(seg_v) and times[k + 1] <= t:
+        while k < last and next_time <= t:
             k += 1
+            next_time = times[k + 1]
         s_ref.append(arc[k] + seg_v[k] * (t - times[k]))
         v_ref.append(seg_v[k])
     return s_ref, v_ref
@@ -150,6 +157,8 @@ def rollout_ego(scene: Scene, config: RuleConfig) -> EgoRollout:
 
     cos_h, sin_h = cos(heading), sin(heading)
     rows = [(ego.x, ego.y, heading, cos_h, sin_h, v)]
+    x_min = x_max = ego.x  # the box of the centres
+    y_min = y_max = ego.y
     max_dsteer = config.max_steer_rate * dt
     two_omega, omega2 = 2 * config.speed_gain, config.speed_gain * config.speed_gain
     steer = 0.0
@@ -197,12 +206,20 @@ def rollout_ego(scene: Scene, config: RuleConfig) -> EgoRollout:
         heading, cos_h, sin_h = heading_new, cos_new, sin_new
         s += ds
         v = v_new
-        rows.append((x + half_wb * cos_h, y + half_wb * sin_h, heading, cos_h, sin_h, v))
-    xs_c, ys_c = [r[0] for r in rows], [r[1] for r in rows]
+        centre_x, centre_y = x + half_wb * cos_h, y + half_wb * sin_h
+        rows.append((centre_x, centre_y, heading, cos_h, sin_h, v))
+        if centre_x < x_min:
+            x_min = centre_x
+        elif centre_x > x_max:
+            x_max = centre_x
+        if centre_y < y_min:
+            y_min = centre_y
+        elif centre_y > y_max:
+            y_max = centre_y
     table = floats(itertools.chain.from_iterable(rows), 6 * (n + 1)).reshape(n + 1, 6)
     return EgoRollout(poses=table[:, :3], speeds=table[:, 5], times=time_grid(n, dt),
                       length=ego.length, width=ego.width, direction=table[:, 3:5],
-                      box=(min(xs_c), min(ys_c), max(xs_c), max(ys_c)), rows=rows)
+                      box=(x_min, y_min, x_max, y_max), rows=rows)
 
 
 @functools.lru_cache(maxsize=64)
