@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from test_rule_properties import agents as agent_strategy
 from test_rule_properties import scenes
@@ -65,3 +65,17 @@ def test_far_agents_are_dropped() -> None:
     near = triggers_module.nearby_agents(ego, triggers_module.sweep_ego(ego, config),
                                          pack_agents(sc.agents), config)
     assert [sc.agents[i].id for i in near] == ["near"]
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.floats(-3.1, 3.1), st.floats(0.1, 100.0), st.floats(-4.0, 4.0),
+       st.floats(90.0, 179.0), st.floats(-50.0, 50.0), st.floats(-50.0, 50.0))
+def test_from_behind_means_a_bearing_beyond_the_rear_angle(bearing: float, distance: float,
+                                                           heading: float, rear_deg: float,
+                                                           x0: float, y0: float) -> None:
+    rear = np.radians(rear_deg)
+    assume(abs(abs(bearing) - rear) > 1e-6)  # the boundary itself is a matter of rounding
+    xy = np.array([[x0 + distance * np.cos(heading + bearing),
+                    y0 + distance * np.sin(heading + bearing)]])
+    behind = triggers_module._from_behind(np.array([x0, y0, heading]), xy, rear)
+    assert bool(behind[0]) == (abs(bearing) > rear)

@@ -231,3 +231,35 @@ def test_earliest_agent_is_critical_and_ties_keep_request_order() -> None:
     twin_a, twin_b = vehicle("a", 14.0, 0.5), vehicle("b", 14.0, -0.5)
     assert assess(scene(10.0, [twin_a, twin_b])).critical_agent_id == "a"
     assert assess(scene(10.0, [twin_b, twin_a])).critical_agent_id == "b"
+
+
+def _triggers(sc: Scene, config: RuleConfig):  # noqa: ANN202
+    from services.rule_aeb import triggers
+    from services.rule_aeb.agents import pack_agents, rollout_table
+    from services.rule_aeb.ego import time_grid
+
+    ego = rollout_ego(sc, config)
+    grid = time_grid(len(ego.times) - 1 + triggers.n_offsets(config), config.dt)
+    roll = rollout_table(pack_agents(sc.agents), np.arange(len(sc.agents)), grid)
+    return triggers.evaluate_triggers(ego, triggers.sweep_ego(ego, config), roll, config, None)
+
+
+def test_a_stopped_ego_has_no_ttc_only_the_collision_itself() -> None:
+    """TTC_t projects a moving ego only: standing, an oncoming car is a collision when it
+    arrives (fronts 15.3 m apart at 10 m/s: 1.53 s), never a TTC trigger before it."""
+    oncoming = vehicle("oncoming", 20.0, 0.0, heading=math.pi, speed=10.0)
+    standing = scene(0.0, [oncoming], plan=straight_plan(0.0))
+    trig = _triggers(standing, RuleConfig())
+    assert np.isinf(trig.ttc).all() and trig.collision.any()
+    decision = assess(standing)
+    assert decision.reason.rule == "collision" and decision.critical_agent_id == "oncoming"
+    assert decision.time_to_collision == pytest.approx(1.53, abs=TOL)
+    # creeping at 1 m/s the ego is projected, and TTC_t sees the car coming
+    assert np.isfinite(_triggers(scene(1.0, [oncoming]), RuleConfig()).ttc).any()
+
+
+def test_a_rear_angle_of_180_degrees_leaves_no_agent_behind() -> None:
+    chaser = vehicle("chaser", -8.0, 0.0, speed=20.0)  # 3.3 m behind, closing at 15 m/s
+    decision = assess(scene(5.0, [chaser]), RuleConfig(rear_angle_deg=180.0))
+    assert decision.action is Action.EMERGENCY_BRAKING and decision.critical_agent_id == "chaser"
+    assert decision.time_to_collision == pytest.approx(3.3 / 15.0, abs=TOL)
