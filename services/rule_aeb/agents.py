@@ -47,6 +47,7 @@ class PredictionGroup(NamedTuple):
 
     members: np.ndarray  # (k,) agent indices
     stamps: np.ndarray  # (m,) [s] the predicted poses' times
+    key: bytes  # the stamps' bytes, the interpolation weights' cache key
     knots: np.ndarray  # (m + 1, k, 3) x, y, heading at t = 0 then at the stamps, knot-major
     #                    (as reductions over knots want); headings as given, not unwrapped
 
@@ -98,25 +99,27 @@ def _prediction_groups(state: np.ndarray, numbers: AgentNumbers
     if counts.count(counts[0]) == len(counts):
         rows = flat.reshape(len(members), counts[0], 4)
         stamps = rows[0, :, 0]
+        key = stamps.tobytes()
         # the common case: shared time stamps (compared as bytes: a third of the numpy way)
-        if flat[:, 0].tobytes() == stamps.tobytes() * len(members):
-            return (_group(state, np.fromiter(members, np.intp, len(members)), stamps, rows),)
+        if flat[:, 0].tobytes() == key * len(members):
+            return (_group(state, np.fromiter(members, np.intp, len(members)), stamps, rows,
+                           key),)
     by_stamps: dict[bytes, list[int]] = {}
     starts = np.cumsum([0, *counts]).tolist()
     for k in range(len(members)):  # only for predictions with different time stamps
         by_stamps.setdefault(flat[starts[k]:starts[k + 1], 0].tobytes(), []).append(k)
-    return tuple(_group(state, np.array([members[k] for k in ks]), np.frombuffer(stamps),
-                        np.stack([flat[starts[k]:starts[k + 1]] for k in ks]))
-                 for stamps, ks in by_stamps.items())
+    return tuple(_group(state, np.array([members[k] for k in ks]), np.frombuffer(key),
+                        np.stack([flat[starts[k]:starts[k + 1]] for k in ks]), key)
+                 for key, ks in by_stamps.items())
 
 
-def _group(state: np.ndarray, members: np.ndarray, stamps: np.ndarray, poses: np.ndarray
-           ) -> PredictionGroup:
+def _group(state: np.ndarray, members: np.ndarray, stamps: np.ndarray, poses: np.ndarray,
+           key: bytes) -> PredictionGroup:
     """A group from its members' poses (k, m, 4) t, x, y, heading."""
-    knots = np.empty((1 + len(stamps), len(members), 3))
+    knots = np.empty((1 + len(stamps), len(members), 3))  # C order, as the reductions want
     knots[0] = state.take(members, axis=0)[:, :3]  # take: a third of state[members, :3]
     knots[1:] = poses[:, :, 1:].transpose(1, 0, 2)
-    return PredictionGroup(members, stamps, knots)
+    return PredictionGroup(members, stamps, key, knots)
 
 
 class ReachBox(NamedTuple):
@@ -222,7 +225,7 @@ def _interpolate(group: PredictionGroup, rows: np.ndarray, times: np.ndarray
     turn = heading[1:] - heading[:-1]
     if np.abs(turn).max() > np.pi:  # unwrap: each turn the short way
         heading[1:] = heading[0] + np.cumsum((turn + np.pi) % (2 * np.pi) - np.pi, axis=0)
-    weighed = _weights(group.stamps.tobytes(), times.tobytes()) @ knots.reshape(len(knots), -1)
+    weighed = _weights(group.key, times.tobytes()) @ knots.reshape(len(knots), -1)
     by_position, by_heading = weighed.reshape(2, len(times), len(rows), 3)
     return as_complex(by_position[:, :, :2]), by_heading[:, :, 2]
 

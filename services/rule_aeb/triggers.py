@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -61,7 +62,8 @@ def _n_offsets(limit: float, dt: float) -> int:
     return max(0, math.ceil(limit / dt - 1e-9) - 1)
 
 
-def _from_behind(ego_pose: np.ndarray, agent_xy: np.ndarray, rear_angle: float) -> np.ndarray:
+def _from_behind(ego_pose: Sequence[float], agent_xy: np.ndarray, rear_angle: float
+                 ) -> np.ndarray:
     """True for agents whose centre now lies beyond `rear_angle` [rad] of the ego's heading:
     their offset's component along the heading is below cos(rear_angle) times its length.
 
@@ -130,6 +132,7 @@ class EgoSweep(NamedTuple):
     radius: float  # [m] the ego's bounding circle
     box: tuple[float, float, float, float]  # centre x, y and half sizes of the box that
     #                                         holds every valid projected centre
+    span: float  # [s] the last time the agents' grid covers: horizon + the longest offset
 
 
 @functools.lru_cache(maxsize=64)
@@ -147,7 +150,8 @@ def sweep_ego(ego: EgoRollout, config: RuleConfig) -> EgoSweep:
     advance = np.multiply.outer(ego.speeds, offsets)  # (n_steps, n_off + 1) [m]
     # projections are straight: the step poses and their farthest valid ends bound them;
     # sixteen steps of six floats, cheaper in Python than in numpy calls
-    reach, stopped_speed = float(offsets[-1]), config.stopped_speed
+    # Python floats, equal to the arrays' (time_grid and _offset_grid multiply alike)
+    reach, stopped_speed = config.dt * (n_off1 - 1), config.stopped_speed
     x_min, y_min, x_max, y_max = ego.box
     stopped = []
     for k, (x, y, _, cos, sin, speed) in enumerate(ego.rows):
@@ -175,7 +179,7 @@ def sweep_ego(ego: EgoRollout, config: RuleConfig) -> EgoSweep:
                     np.array((0.5 * ego.length, 0.5 * ego.width)),
                     0.5 * math.hypot(ego.length, ego.width),
                     (0.5 * (x_min + x_max), 0.5 * (y_min + y_max), 0.5 * (x_max - x_min),
-                     0.5 * (y_max - y_min)))
+                     0.5 * (y_max - y_min)), (len(ego.times) - 1) * config.dt + reach)
 
 
 def nearby_agents(ego: EgoRollout, sweep: EgoSweep, table: AgentTable,
@@ -189,11 +193,11 @@ def nearby_agents(ego: EgoRollout, sweep: EgoSweep, table: AgentTable,
     if len(table.state) == 0:
         return np.zeros(0, dtype=int)
     margin = sweep.radius + TOUCH  # touching counts: keep exact contacts out of rounding
-    box = reach_bounds(table, float(ego.times[-1]) + float(sweep.offsets[-1]))
+    box = reach_bounds(table, sweep.span)
     x, y, half_x, half_y = sweep.box
     near = np.abs(box.x - x) <= box.half_x + (half_x + margin)
     near &= np.abs(box.y - y) <= box.half_y + (half_y + margin)
-    near &= ~_from_behind(ego.poses[0], table.state[:, :2], math.radians(config.rear_angle_deg))
+    near &= ~_from_behind(ego.rows[0], table.state[:, :2], math.radians(config.rear_angle_deg))
     return near.nonzero()[0]
 
 
@@ -215,7 +219,7 @@ def evaluate_triggers(ego: EgoRollout, sweep: EgoSweep, agents: AgentRollout,
     once (as complex numbers: one product), bounding circles pick the candidate pairs, and
     `geometry.overlap_in_frame`, the separating-axis test in that frame, decides them.
     """
-    n_agents = len(agents.length)
+    n_agents = len(agents.sizes)
     n_steps = len(ego.times)
     off_area = _off_area(ego, area)
     if n_agents == 0:
