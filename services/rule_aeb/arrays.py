@@ -8,7 +8,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
-__all__ = ["as_complex", "as_pairs", "floats", "frozen", "windows"]
+__all__ = ["as_complex", "floats", "frozen", "windows"]
 
 
 def floats(values: Iterable[float], count: int) -> np.ndarray:
@@ -28,11 +28,6 @@ def as_complex(pairs: np.ndarray) -> np.ndarray:
     if pairs.strides[-1] != pairs.itemsize:
         pairs = np.ascontiguousarray(pairs)
     return pairs.view(np.complex128)[..., 0]
-
-
-def as_pairs(z: np.ndarray) -> np.ndarray:
-    """(...) complex -> (..., 2) float64 real, imaginary parts, a view when it can be."""
-    return np.ascontiguousarray(z)[..., None].view(np.float64)
 
 
 def frozen(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .arrays import as_complex, as_pairs
+from .arrays import as_complex
 
 __all__ = ["PoseIdx", "box_corners", "boxes_overlap", "overlap_in_frame"]
 
@@ -44,25 +44,28 @@ def box_corners(poses: np.ndarray, length: np.ndarray | float,
     return np.stack([world_x, world_y], axis=-1)
 
 
-def overlap_in_frame(rel: np.ndarray, turn: np.ndarray, half_a: np.ndarray,
+def overlap_in_frame(rel: np.ndarray, turn: np.ndarray, half_a: complex | np.ndarray,
                      half_b: np.ndarray) -> np.ndarray:
-    """The separating-axis test in the frame of box A (centred at 0, heading 0) -> bool (...).
+    """The separating-axis test in the frame of box A (centred at 0, heading 0) -> bool (p,).
 
-    rel: B's centre in that frame, complex x + iy (...); turn: B's heading in that frame as
-    the unit complex cos + i sin (...); half_a, half_b: half length and half width, (..., 2)
-    or (2,). Each box's axes are tested as one pair: the centre's coordinates along them
-    against the two boxes' extents, |c| and |s| weighting the other box's half sizes.
-    Touching counts (a 1e-9 m tolerance). The rule's narrow phase holds positions in A's
-    frame already and calls this directly; `boxes_overlap` gets there from world poses.
+    rel: B's centre in that frame, complex x + iy; turn: B's heading in that frame as the
+    unit complex cos + i sin; half_b: B's half length + i half width; all one-dimensional
+    and contiguous (p,); half_a: A's, a complex number or (p,). Each box's two axes are
+    tested as one complex number: its extents along the other's axes are |cos| times its
+    half sizes plus |sin| times them swapped (i conj), and the centre's coordinates, real
+    and imaginary parts side by side in memory, are compared with them at once (36 numpy
+    calls in the pairwise float form, 20 here). Touching counts (a 1e-9 m tolerance). The
+    rule's narrow phase holds positions in A's frame already and calls this directly;
+    `boxes_overlap` gets there from world poses.
     """
-    eps = 1e-9
-    weights = np.abs(as_pairs(turn))  # |cos|, |sin|
-    swapped = weights[..., ::-1]
-    reach_b = weights * half_b[..., :1] + swapped * half_b[..., 1:]  # B along A's axes
-    reach_a = weights * half_a[..., :1] + swapped * half_a[..., 1:]  # A along B's axes
-    sep = np.abs(as_pairs(rel)) > reach_b + (half_a + eps)
-    sep |= np.abs(as_pairs(rel * turn.conj())) > reach_a + (half_b + eps)
-    return ~(sep[..., 0] | sep[..., 1])
+    eps = 1e-9 + 1e-9j
+    cos, sin = np.abs(turn.real), np.abs(turn.imag)
+    reach_b = cos * half_b + sin * (1j * np.conj(half_b))  # B along A's axes
+    reach_a = cos * half_a + sin * (1j * np.conj(half_a))  # A along B's axes
+    sep = np.abs(rel.view(np.float64)) > (reach_b + (half_a + eps)).view(np.float64)
+    sep |= np.abs((rel * turn.conj()).view(np.float64)) > (reach_a + (half_b + eps)).view(
+        np.float64)
+    return sep.view(np.uint16) == 0  # each pair of axis tests as one number: neither separates
 
 
 def boxes_overlap(poses_a: np.ndarray, length_a: np.ndarray | float, width_a: np.ndarray | float,
@@ -71,6 +74,8 @@ def boxes_overlap(poses_a: np.ndarray, length_a: np.ndarray | float, width_a: np
     """Exact overlap of box pairs (broadcast over leading axes; touching counts) -> bool."""
     ha, hb = poses_a[..., PoseIdx.HEADING], poses_b[..., PoseIdx.HEADING]
     gap = as_complex(poses_b[..., :PoseIdx.HEADING] - poses_a[..., :PoseIdx.HEADING])
-    half_a = 0.5 * np.stack(np.broadcast_arrays(length_a, width_a), axis=-1)
-    half_b = 0.5 * np.stack(np.broadcast_arrays(length_b, width_b), axis=-1)
-    return overlap_in_frame(gap * np.exp(-1j * ha), np.exp(1j * (hb - ha)), half_a, half_b)
+    half_a = 0.5 * np.asarray(length_a, dtype=float) + 0.5j * np.asarray(width_a, dtype=float)
+    half_b = 0.5 * np.asarray(length_b, dtype=float) + 0.5j * np.asarray(width_b, dtype=float)
+    parts = np.broadcast_arrays(gap * np.exp(-1j * ha), np.exp(1j * (hb - ha)), half_a, half_b)
+    rel, turn, half_a, half_b = (np.ascontiguousarray(part).ravel() for part in parts)
+    return overlap_in_frame(rel, turn, half_a, half_b).reshape(parts[0].shape)

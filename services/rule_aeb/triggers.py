@@ -32,7 +32,7 @@ import numpy as np
 import shapely
 
 from .agents import AgentRollout, AgentTable, reach_bounds
-from .arrays import as_complex, as_pairs, frozen, windows
+from .arrays import as_complex, frozen, windows
 from .config import RuleConfig
 from .ego import EgoRollout
 from .geometry import PoseIdx, box_corners, boxes_overlap, overlap_in_frame
@@ -128,7 +128,7 @@ class EgoSweep(NamedTuple):
     shift: np.ndarray  # (n_steps, n_off + 1, 1) complex: the projected centre, turned; real
     #                    +inf for offsets j >= 1 of a stopped step (no projection: nothing
     #                    is near it), so that the bounding circles drop those pairs
-    half_size: np.ndarray  # (2,) [m] the ego's half length and half width
+    half_size: complex  # [m] the ego's half length + i half width
     radius: float  # [m] the ego's bounding circle
     box: tuple[float, float, float, float]  # centre x, y and half sizes of the box that
     #                                         holds every valid projected centre
@@ -176,7 +176,7 @@ def sweep_ego(ego: EgoRollout, config: RuleConfig) -> EgoSweep:
     frame = direction.conj()[:, None]  # (n_steps, 1)
     shift = (xy * frame[:, 0])[:, None] + advance
     return EgoSweep(offsets, step_of, offset_of, frame[:, :, None], shift[:, :, None],
-                    np.array((0.5 * ego.length, 0.5 * ego.width)),
+                    complex(0.5 * ego.length, 0.5 * ego.width),
                     0.5 * math.hypot(ego.length, ego.width),
                     (0.5 * (x_min + x_max), 0.5 * (y_min + y_max), 0.5 * (x_max - x_min),
                      0.5 * (y_max - y_min)), (len(ego.times) - 1) * config.dt + reach)
@@ -238,7 +238,7 @@ def evaluate_triggers(ego: EgoRollout, sweep: EgoSweep, agents: AgentRollout,
     ki, ji = sweep.step_of[kj], sweep.offset_of[kj]
     turn = agents.heading[ki + ji, ai] - ego.poses[ki, 2]  # the agent's heading, that frame
     hit = overlap_in_frame(rel.ravel()[pairs], np.exp(1j * turn), sweep.half_size,
-                           as_pairs(half_sizes[ai]))
+                           half_sizes[ai])
     if not np.count_nonzero(hit):
         return Triggers(*_no_hits(n_agents, n_steps), off_area, hit=False)
     collision = np.zeros((n_agents, n_steps), dtype=bool)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.rule_aeb.arrays import as_complex, as_pairs, windows
+from services.rule_aeb.arrays import as_complex, windows
 
 
 @pytest.mark.parametrize("shape", [(7,), (7, 3), (6, 2, 2)])
@@ -25,8 +25,10 @@ def test_windows_of_a_strided_array_copy_it_first() -> None:
     assert np.array_equal(windows(a, 4)[2], a[2:6])
 
 
-def test_complex_views_round_trip() -> None:
+def test_complex_views_share_the_rows_and_copy_otherwise() -> None:
     rows = np.arange(12.0).reshape(3, 4)
     z = as_complex(rows[:, :2])
     assert np.shares_memory(z, rows) and np.array_equal(z, rows[:, 0] + 1j * rows[:, 1])
-    assert np.array_equal(as_pairs(z), rows[:, :2])
+    apart = as_complex(rows[:, ::2])  # x and y not side by side: a copy
+    assert not np.shares_memory(apart, rows)
+    assert np.array_equal(apart, rows[:, 0] + 1j * rows[:, 2])
