@@ -175,19 +175,22 @@ def reach_bounds(table: AgentTable, horizon: float) -> ReachBox:
     return box
 
 
+_BRAKING = -1e-6  # [m/s^2] accelerations below this stop the agent; tinier ones never stop
+#                   within a horizon
+
+
 def _stop_time(v0: np.ndarray, a: np.ndarray) -> np.ndarray:
-    """[s] when a braking agent stops (inf for the others); tinier decelerations never stop
-    within a horizon."""
+    """[s] when a braking agent stops (inf for the others)."""
     t_stop = np.empty_like(a)
     t_stop.fill(np.inf)
-    return np.divide(-v0, a, out=t_stop, where=a < -1e-6)
+    return np.divide(-v0, a, out=t_stop, where=a < _BRAKING)
 
 
 def _kinematic(state: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """state (n, >= 6) by StateIdx -> centres x + iy and headings, each (n_times, n)."""
     start = as_complex(state[:, :2])
     h0, v0, a, w = state[:, 2], state[:, 3], state[:, 4], state[:, 5]
-    if not (np.count_nonzero(w) or np.count_nonzero(a < -1e-6)):
+    if not (np.count_nonzero(w) or np.count_nonzero(a < _BRAKING)):
         # none turns or stops: quadratic paths, one product with a cached basis in time
         u = np.exp(1j * h0)
         coefficients = np.empty((3, len(state)), dtype=np.complex128)
