@@ -30,6 +30,7 @@ from proto import Scene
 
 from .arrays import floats, frozen
 from .config import RuleConfig
+from .geometry import bounds
 
 __all__ = ["EgoRollout", "rollout_ego", "time_grid"]
 
@@ -157,8 +158,6 @@ def rollout_ego(scene: Scene, config: RuleConfig) -> EgoRollout:
 
     cos_h, sin_h = cos(heading), sin(heading)
     rows = [(ego.x, ego.y, heading, cos_h, sin_h, v)]
-    x_min = x_max = ego.x  # the box of the centres
-    y_min = y_max = ego.y
     max_dsteer = config.max_steer_rate * dt
     two_omega, omega2 = 2 * config.speed_gain, config.speed_gain * config.speed_gain
     steer = 0.0
@@ -206,20 +205,11 @@ def rollout_ego(scene: Scene, config: RuleConfig) -> EgoRollout:
         heading, cos_h, sin_h = heading_new, cos_new, sin_new
         s += ds
         v = v_new
-        centre_x, centre_y = x + half_wb * cos_h, y + half_wb * sin_h
-        rows.append((centre_x, centre_y, heading, cos_h, sin_h, v))
-        if centre_x < x_min:
-            x_min = centre_x
-        elif centre_x > x_max:
-            x_max = centre_x
-        if centre_y < y_min:
-            y_min = centre_y
-        elif centre_y > y_max:
-            y_max = centre_y
+        rows.append((x + half_wb * cos_h, y + half_wb * sin_h, heading, cos_h, sin_h, v))
     table = floats(itertools.chain.from_iterable(rows), 6 * (n + 1)).reshape(n + 1, 6)
     return EgoRollout(poses=table[:, :3], speeds=table[:, 5], times=time_grid(n, dt),
                       length=ego.length, width=ego.width, direction=table[:, 3:5],
-                      box=(x_min, y_min, x_max, y_max), rows=rows)
+                      box=bounds(rows, (ego.x, ego.y, ego.x, ego.y)), rows=rows)
 
 
 @functools.lru_cache(maxsize=64)

@@ -12,11 +12,13 @@ alone took 0.76 ms, beyond the whole 0.3 ms budget. Shapely does the arbitrary p
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
+
 import numpy as np
 
 from .arrays import as_complex
 
-__all__ = ["PoseIdx", "box_corners", "boxes_overlap", "overlap_in_frame"]
+__all__ = ["PoseIdx", "bounds", "box_corners", "boxes_overlap", "overlap_in_frame"]
 
 
 class PoseIdx:
@@ -25,6 +27,24 @@ class PoseIdx:
     X = 0
     Y = 1
     HEADING = 2
+
+
+def bounds(points: Iterable[Sequence[float]], box: tuple[float, float, float, float]
+           ) -> tuple[float, float, float, float]:
+    """`box` (x_min, y_min, x_max, y_max) grown to hold the points (their first two numbers
+    x, y). Python floats: the ego's few points, where numpy's per-call cost would dominate."""
+    x_min, y_min, x_max, y_max = box
+    for point in points:
+        x, y = point[0], point[1]
+        if x < x_min:
+            x_min = x
+        elif x > x_max:
+            x_max = x
+        if y < y_min:
+            y_min = y
+        elif y > y_max:
+            y_max = y
+    return x_min, y_min, x_max, y_max
 
 
 _UNIT_CORNERS = np.array([[0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5], [0.5, -0.5]])  # (4, 2)

@@ -35,7 +35,7 @@ from .agents import AgentRollout, AgentTable, reach_bounds
 from .arrays import as_complex, frozen, windows
 from .config import RuleConfig
 from .ego import EgoRollout
-from .geometry import PoseIdx, box_corners, boxes_overlap, overlap_in_frame
+from .geometry import PoseIdx, bounds, box_corners, boxes_overlap, overlap_in_frame
 
 __all__ = ["EgoSweep", "Triggers", "evaluate_triggers", "n_offsets", "nearby_agents",
            "sweep_ego"]
@@ -148,25 +148,13 @@ def sweep_ego(ego: EgoRollout, config: RuleConfig) -> EgoSweep:
     n_off1 = n_offsets(config) + 1
     offsets, step_of, offset_of = _offset_grid(len(ego.times), n_off1, config.dt)
     advance = np.multiply.outer(ego.speeds, offsets)  # (n_steps, n_off + 1) [m]
-    # projections are straight: the step poses and their farthest valid ends bound them;
-    # sixteen steps of six floats, cheaper in Python than in numpy calls
-    # Python floats, equal to the arrays' (time_grid and _offset_grid multiply alike)
+    # projections are straight: the step poses and their farthest valid ends bound them, in
+    # Python floats (a few points); reach is offsets[-1], computed as _offset_grid does
     reach, stopped_speed = config.dt * (n_off1 - 1), config.stopped_speed
-    x_min, y_min, x_max, y_max = ego.box
-    stopped = []
-    for k, (x, y, _, cos, sin, speed) in enumerate(ego.rows):
-        if speed < stopped_speed:
-            stopped.append(k)
-            continue
-        end_x, end_y = x + (speed * reach) * cos, y + (speed * reach) * sin
-        if end_x < x_min:
-            x_min = end_x
-        elif end_x > x_max:
-            x_max = end_x
-        if end_y < y_min:
-            y_min = end_y
-        elif end_y > y_max:
-            y_max = end_y
+    stopped = [k for k, row in enumerate(ego.rows) if row[5] < stopped_speed]
+    ends = [(x + (speed * reach) * cos, y + (speed * reach) * sin)
+            for x, y, _, cos, sin, speed in ego.rows if speed >= stopped_speed]
+    x_min, y_min, x_max, y_max = bounds(ends, ego.box)
     if stopped:  # j = 0 (C_t) is tested even when stopped
         advance[stopped, 1:] = np.inf
     # rows of the ego's table hold x, y and cos, sin side by side: complex views of them;
