@@ -10,7 +10,8 @@ What it gets wrong, on purpose (each is a blind spot the AEB is there for):
 - misses and confirmation: each object is detected with a probability per frame, and a
   track is published only after `min_hits` consecutive detections;
 - noise on position, speed and heading;
-- false positives: a face printed on a truck is detected as a pedestrian stepping out.
+- false positives: a face printed on a truck, or a person on a bus poster, is detected as a
+  pedestrian stepping out.
 
 The random generator is passed in, so a seed reproduces a run.
 """
@@ -26,7 +27,11 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from sim.world import ActorState, Snapshot
 
-__all__ = ["Detection", "Perception", "PerceptionConfig"]
+__all__ = ["PHANTOM_ADVERTS", "Detection", "Perception", "PerceptionConfig"]
+
+# printed people a detector takes for pedestrians: a face on a truck, a person on a bus poster
+PHANTOM_ADVERTS = frozenset({"face", "poster"})
+ADVERT_OFFSET = {"face": -0.15, "poster": 0.2}  # where along the side it is printed (x length)
 
 
 class PerceptionConfig(BaseModel):
@@ -132,7 +137,7 @@ class Perception:
         """The pedestrian a detector sees in the face printed on the truck's ego-facing side."""
         cfg, ego = self.config, snap.ego
         side = 1.0 if truck.y > ego.y else -1.0  # truck on the ego's left: its right side shows
-        x = truck.x - 0.15 * truck.length
+        x = truck.x + ADVERT_OFFSET[truck.advert or "face"] * truck.length
         y = truck.y - side * (truck.width / 2 + 0.3)
         bearing = math.atan2(y - ego.y, x - ego.x) - ego.heading
         if x - ego.x < 2.0 or abs(bearing) > math.radians(cfg.fp_fov_deg):
@@ -158,7 +163,7 @@ class Perception:
             p = cfg.p_detect_vehicle if a.category in ("vehicle", "static") else cfg.p_detect_vru
             if self.rng.random() < p:
                 raw[a.id] = self._noisy(a, ego_xy, snap.t)
-            if a.advert == "face" and self.rng.random() < cfg.fp_probability:
+            if a.advert in PHANTOM_ADVERTS and self.rng.random() < cfg.fp_probability:
                 ph = self._phantom(a, snap)
                 if ph is not None:
                     raw[ph.id] = ph

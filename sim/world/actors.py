@@ -47,9 +47,12 @@ class ActorState:
     width: float
     height: float
     color: str  # a name of COLORS
-    advert: str | None = None  # "face": a printed face on the side (the paper's case b)
+    advert: str | None = None  # printed on the side: "face" (the paper's case b), "poster"
     brake_light: bool = False
     occludes: bool = True  # blocks line of sight (vehicles, static objects)
+
+    def __deepcopy__(self, memo: dict) -> ActorState:
+        return self  # immutable: a copy of a world may share it
 
     @property
     def velocity(self) -> tuple[float, float]:

@@ -27,6 +27,9 @@ class EgoState:
     width: float
     wheelbase: float
 
+    def __deepcopy__(self, memo: dict) -> EgoState:
+        return self  # immutable: a copy of a world may share it
+
     @classmethod
     def of(cls, s: BicycleState, p: BicycleParams) -> EgoState:
         return cls(s.x, s.y, s.heading, s.speed, s.accel, s.steer, p.length, p.width,
@@ -48,6 +51,9 @@ class Snapshot:
     ego: EgoState
     actors: tuple[ActorState, ...]
     lights: dict[str, str]
+
+    def __deepcopy__(self, memo: dict) -> Snapshot:
+        return self  # never changed once taken: a copy of a world may share it
 
 
 @dataclass(frozen=True)
