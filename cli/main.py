@@ -20,6 +20,9 @@ COMMANDS: tuple[tuple[tuple[str, ...], str, str], ...] = (
     (("build-tiny-model",), "services.mllm_aeb.build_cli", "write the embedded tiny model"),
     (("up",), "cli.up", "start rule, MLLM and gateway together"),
     (("sim", "run"), "sim.cli", "run the closed-loop scenario suites"),
+    (("data", "build"), "training.data.cli", "build training data from the simulator"),
+    (("data", "convert"), "training.convert.cli", "convert Bench2Drive or MM-AU to samples"),
+    (("eval",), "training.eval.cli", "score a model or predictions open-loop (paper metrics)"),
 )
 
 
