@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 __all__ = ["FrameError", "Preprocessing", "decode_frame", "decode_frames", "encode_frame"]
 
@@ -49,6 +49,19 @@ class Preprocessing(BaseModel):
     do_normalize: bool = True
     image_mean: tuple[float, float, float] = (0.5, 0.5, 0.5)
     image_std: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    crop: tuple[float, float, float, float] | None = Field(
+        None, description="(left, top, right, bottom) fractions of the frame kept before the "
+        "resize (ours, key `dual_aeb_crop`): a small model keeps the road's detail; None: all")
+
+    @field_validator("crop")
+    @classmethod
+    def _crop_inside(cls, crop):
+        if crop is not None:
+            left, top, right, bottom = crop
+            if not (0.0 <= left < right <= 1.0 and 0.0 <= top < bottom <= 1.0):
+                raise ValueError("crop must be fractions with 0 <= left < right <= 1 and "
+                                 "0 <= top < bottom <= 1")
+        return crop
 
     @classmethod
     def from_dict(cls, raw: dict) -> Preprocessing:
@@ -61,7 +74,8 @@ class Preprocessing(BaseModel):
             hw = {}
         keys = ("resample", "do_convert_rgb", "do_resize", "do_rescale", "rescale_factor",
                 "do_normalize", "image_mean", "image_std")
-        return cls(**hw, **{k: raw[k] for k in keys if raw.get(k) is not None})
+        extra = {"crop": raw["dual_aeb_crop"]} if raw.get("dual_aeb_crop") else {}
+        return cls(**hw, **extra, **{k: raw[k] for k in keys if raw.get(k) is not None})
 
     @classmethod
     def from_dir(cls, model_dir: Path) -> Preprocessing:
@@ -85,6 +99,7 @@ class Preprocessing(BaseModel):
             "resample": self.resample,
             "rescale_factor": self.rescale_factor,
             "size": {"height": self.height, "width": self.width},
+            **({"dual_aeb_crop": list(self.crop)} if self.crop else {}),
         }
 
 
@@ -105,6 +120,10 @@ def decode_frame(index: int, data: str, prep: Preprocessing, *, max_pixels: int)
                 img.load()
                 if prep.do_convert_rgb:
                     img = img.convert("RGB")
+                if prep.crop is not None:
+                    left, top, right, bottom = prep.crop
+                    img = img.crop((round(left * width), round(top * height),
+                                    round(right * width), round(bottom * height)))
                 if prep.do_resize:
                     img = img.resize((prep.width, prep.height),
                                      resample=Image.Resampling(prep.resample))

@@ -70,3 +70,21 @@ def test_decoding_stops_between_frames_once_the_deadline_has_passed():
         decode_frames([frame] * 5, PREP, max_frames=8, max_pixels=100, expired=expired)
     assert decode_frames([frame] * 5, PREP, max_frames=8, max_pixels=100,
                          expired=lambda: False).shape[0] == 5
+
+
+def test_crop_keeps_the_named_region_before_the_resize(tmp_path):
+    img = Image.new("RGB", (40, 40), (0, 0, 0))
+    img.paste((255, 255, 255), (20, 20, 40, 40))  # the bottom-right quarter is white
+    prep = Preprocessing(height=8, width=8, crop=(0.5, 0.5, 1.0, 1.0))
+    out = decode_frame(0, encode_frame(img), prep, max_pixels=10**6)
+    assert out.shape == (3, 8, 8) and np.allclose(out, 1.0)  # only white is left
+    full = decode_frame(0, encode_frame(img), PREP, max_pixels=10**6)
+    assert full.min() < -0.9  # without the crop the black part stays
+    (tmp_path / "preprocessor_config.json").write_text(
+        __import__("json").dumps(prep.to_hub_dict()))
+    assert Preprocessing.from_dir(tmp_path) == prep
+
+
+def test_a_crop_outside_the_frame_is_refused():
+    with pytest.raises(ValueError, match="crop"):
+        Preprocessing(crop=(0.6, 0.0, 0.4, 1.0))
