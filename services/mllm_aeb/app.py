@@ -33,16 +33,17 @@ log = logging.getLogger(__name__)
 
 
 def load_runner(settings: MLLMSettings) -> BatchRunner:
-    """The model named by the settings (default: the embedded tiny model) as a runner."""
+    """The model named by the settings (default: `default_model_dir`) as a runner."""
     import torch
 
+    from .config import default_model_dir
     from .model import DualAEBModel
     from .runner import ModelRunner
-    from .tiny import ensure_tiny
 
     if settings.torch_threads:
         torch.set_num_threads(settings.torch_threads)
-    model_dir = settings.model if settings.model is not None else ensure_tiny(settings.cache_dir)
+    model_dir = settings.model if settings.model is not None \
+        else default_model_dir(settings.cache_dir)
     model = DualAEBModel.from_pretrained(model_dir, device=settings.device, dtype=settings.dtype)
     log.info("loaded %s from %s", model.name, model_dir)
     return ModelRunner(model, max_new_tokens=settings.max_new_tokens)

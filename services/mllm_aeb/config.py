@@ -15,13 +15,26 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from proto import Limits
 
-__all__ = ["MLLMSettings", "default_cache_dir"]
+__all__ = ["EMBEDDED_MODEL_DIR", "MLLMSettings", "default_cache_dir", "default_model_dir"]
+
+# the trained default model shipped with the package (`make model` rebuilds it)
+EMBEDDED_MODEL_DIR = Path(__file__).resolve().parent / "default_model"
 
 
 def default_cache_dir() -> Path:
     """Where the embedded tiny model is built on first use (`$XDG_CACHE_HOME/dual-aeb`)."""
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(base) / "dual-aeb" / "tiny-dual-aeb"
+
+
+def default_model_dir(cache_dir: Path | None = None) -> Path:
+    """The model used when none is named: the trained model shipped in the package, or, in
+    a checkout without it, the untrained tiny model built into `cache_dir` on first use."""
+    if (EMBEDDED_MODEL_DIR / "dual_aeb.json").is_file():
+        return EMBEDDED_MODEL_DIR
+    from .tiny import ensure_tiny
+
+    return ensure_tiny(cache_dir or default_cache_dir())
 
 
 class MLLMSettings(BaseSettings):
@@ -38,10 +51,11 @@ class MLLMSettings(BaseSettings):
 
     # model
     model: Path | None = Field(
-        None, description="model directory (save_pretrained layout); default: the embedded "
-        "tiny model, built into cache_dir on first use")
+        None, description="model directory (save_pretrained layout); default: the trained "
+        "model shipped in the package (services/mllm_aeb/default_model)")
     cache_dir: Path = Field(default_factory=default_cache_dir,
-                            description="where the embedded tiny model is built")
+                            description="where the untrained tiny model is built when the "
+                            "package ships no trained one")
     device: str = Field("auto", description="auto (cuda if available, else cpu), cpu, cuda, cuda:1")
     dtype: Literal["auto", "float32", "bfloat16", "float16"] = Field(
         "auto", description="auto: bfloat16 on a GPU that supports it, float32 on CPU")

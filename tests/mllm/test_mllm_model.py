@@ -155,3 +155,19 @@ def test_ensure_tiny_builds_once_into_an_existing_directory(tmp_path, tiny_dir):
     stamp = (cache / "model.safetensors").stat().st_mtime_ns
     ensure_tiny(cache)
     assert (cache / "model.safetensors").stat().st_mtime_ns == stamp  # not rebuilt
+
+
+def test_the_default_model_is_the_shipped_one_else_the_tiny_build(tmp_path, tiny_dir,
+                                                                   monkeypatch):
+    import shutil
+
+    from services.mllm_aeb import config
+
+    shipped = tmp_path / "shipped"
+    monkeypatch.setattr(config, "EMBEDDED_MODEL_DIR", shipped)
+    cache = tmp_path / "cache"
+    assert config.default_model_dir(cache) == cache  # nothing shipped: the tiny build
+    assert (cache / "dual_aeb.json").is_file()
+    shutil.copytree(tiny_dir, shipped)
+    assert config.default_model_dir(tmp_path / "other") == shipped
+    assert not (tmp_path / "other").exists()
