@@ -34,7 +34,7 @@ from .clients import (
     RuleClient,
 )
 from .config import GatewaySettings
-from .decision_log import DecisionLog
+from .decision_log import open_log
 from .fastpath import DecideFastPath
 from .metrics import GatewayMetrics
 from .service import DecideService
@@ -77,10 +77,7 @@ def build_service(settings: GatewaySettings, *, rule: RuleClient | None = None,
         rule = kind(settings.rule_url, max_connections=settings.rule_max_connections)
     if mllm is None and settings.mllm_url:
         mllm = HttpMllmClient(settings.mllm_url, max_connections=settings.mllm_max_inflight)
-    log = None
-    if settings.log_path is not None:
-        log = DecisionLog(settings.log_path, flush_ms=settings.log_flush_ms,
-                          max_bytes=settings.log_max_bytes, backups=settings.log_backups)
+    log = open_log(settings)
     local_rule = local_rule or LocalRuleClient.from_environment()
     return DecideService(settings, rule=rule, local_rule=local_rule, mllm=mllm, log=log,
                          metrics=metrics, clock=clock)

@@ -6,6 +6,20 @@
 
 Imports only pydantic and `proto`, so a simulator can call it in-process.
 
+The verdict's action Y (`verdict_action`) comes from the MLLM's two outputs: its braking head
+(the paper's BSG, `brake_probability`) brakes when it reaches `brake_threshold`; its answer's
+meta-action (`action`) says whether to warn. When they disagree (H: the head brakes):
+
+    answer              H (p >= threshold)              not H (p < threshold)
+    normal              emergency_braking (head_brakes) normal (agree)
+    early_warning       emergency_braking (head_brakes) early_warning (agree)
+    emergency_braking   emergency_braking (agree)       early_warning (head_withholds)
+
+Only the head brakes (the paper's braking signal, the output its precision and recall
+measure); an answer of emergency braking that the head does not back is kept as a warning,
+not dropped. A verdict whose outputs disagree may raise the rule's action but never lower it
+(`head_withholds` under a rule emergency brake: the rule and the answer both say brake).
+
 The table (X = the rule's action, Y = the verdict's action, normal < early_warning <
 emergency_braking):
 
@@ -15,13 +29,16 @@ emergency_braking):
       contact <= hard_brake_floor_s                           else rule ("safety floor")
     Y == X (confirms)                X                        mllm / mllm_cached
     Y > X (escalates)                Y (X if not allowed)     mllm(_cached) / rule
-    Y < X (de-escalates)             Y, if allowed and the    mllm(_cached) / rule
-                                     verdict was shown a rule
+    Y < X (de-escalates)             Y, if allowed, the       mllm(_cached) / rule
+                                     verdict's outputs agree
+                                     and it was shown a rule
                                      action >= X; else X
 
 brake is true exactly when the final action is emergency_braking. brake_signal is the MLLM's
 brake_probability when its verdict decided (source mllm / mllm_cached), else the rule's
-action mapped through rule_signal_{normal,warning,emergency} (0.0 / 0.4 / 1.0 by default).
+action mapped through rule_signal_{normal,warning,emergency} (0.0 / 0.4 / 1.0 by default);
+the configuration keeps the rule's signals on the right side of the threshold, so brake is
+always `brake_signal >= brake_threshold`.
 
 Freshness: a verdict is fresh while `0 <= age_s <= mllm_fresh_s`, where `age_s` is the stream
 clock now (the request's timestamp) minus the timestamp of the newest frame the MLLM saw:
@@ -31,13 +48,14 @@ how old the world it describes is, however long the MLLM took.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import StrEnum
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from proto import Action, InferResponse, RuleDecision, Source
 
-__all__ = ["SEVERITY", "ArbitrationConfig", "Final", "Verdict", "arbitrate", "is_fresh",
-           "mllm_due", "rule_signal"]
+__all__ = ["SEVERITY", "ArbitrationConfig", "Basis", "Final", "Verdict", "arbitrate",
+           "is_fresh", "mllm_due", "rule_signal", "signal_problem", "verdict_action"]
 
 SEVERITY: dict[Action, int] = {Action.NORMAL: 0, Action.EARLY_WARNING: 1,
                                Action.EMERGENCY_BRAKING: 2}
@@ -68,11 +86,62 @@ class ArbitrationConfig(BaseModel):
                                       description="brake_signal when the rule's normal stands")
     rule_signal_warning: float = Field(0.4, ge=0, le=1,
                                        description="brake_signal when the rule's early warning "
-                                       "stands: below 0.5, so a 0.5 threshold agrees with "
-                                       "brake=false")
+                                       "stands: below brake_threshold, so the signal agrees "
+                                       "with brake=false")
     rule_signal_emergency: float = Field(1.0, ge=0, le=1,
                                          description="brake_signal when the rule's emergency "
                                          "brake stands")
+    brake_threshold: float = Field(0.5, gt=0, le=1,
+                                   description="the MLLM brakes when its braking head's "
+                                   "brake_probability (the paper's BSG) reaches this, whatever "
+                                   "its answer's meta-action says; below it, an answer of "
+                                   "emergency braking is an early warning")
+
+    @model_validator(mode="after")
+    def _signals_match_the_threshold(self) -> ArbitrationConfig:
+        problem = signal_problem(self.rule_signal_normal, self.rule_signal_warning,
+                                 self.rule_signal_emergency, self.brake_threshold)
+        if problem:
+            raise ValueError(problem)
+        return self
+
+
+def signal_problem(normal: float, warning: float, emergency: float,
+                   threshold: float) -> str | None:
+    """Why these rule signals and this threshold would let brake and brake_signal disagree
+    (None if they cannot)."""
+    for name, value in (("rule_signal_normal", normal), ("rule_signal_warning", warning)):
+        if value >= threshold:
+            return (f"{name} ({value}) must be below brake_threshold ({threshold}): a rule "
+                    "decision that does not brake must not signal braking")
+    if emergency < threshold:
+        return f"rule_signal_emergency ({emergency}) must reach brake_threshold ({threshold})"
+    return None
+
+
+class Basis(StrEnum):
+    """Which of the MLLM's two outputs made its verdict's action (the module's 2x3 table)."""
+
+    AGREE = "agree"  # the head and the answer say the same
+    HEAD_BRAKES = "head_brakes"  # the head reached the threshold over an answer that warns less
+    HEAD_WITHHOLDS = "head_withholds"  # the answer says brake, the head does not: a warning
+
+
+def verdict_action(response: InferResponse, threshold: float) -> tuple[Action, Basis, str]:
+    """The verdict's action from the braking head and the answer (the 2x3 table), which
+    output decided, and that in words."""
+    answer = Action(response.action)
+    p = float(response.brake_probability)
+    if p >= threshold:
+        if answer is Action.EMERGENCY_BRAKING:
+            return answer, Basis.AGREE, f"head {p:.2f} >= {threshold} and answer agree"
+        return (Action.EMERGENCY_BRAKING, Basis.HEAD_BRAKES,
+                f"head {p:.2f} >= {threshold} brakes over the answer's {answer.value}")
+    if answer is Action.EMERGENCY_BRAKING:
+        return (Action.EARLY_WARNING, Basis.HEAD_WITHHOLDS,
+                f"head {p:.2f} < {threshold} withholds the answer's emergency_braking: "
+                "early_warning")
+    return answer, Basis.AGREE, f"answer {answer.value}, head {p:.2f} < {threshold}"
 
 
 @dataclass(frozen=True, slots=True)
@@ -96,6 +165,8 @@ class Final:
     source: Source
     reason: str
     verdict_fresh: bool  # a verdict was given and fresh (it decided, or the rule overrode it)
+    verdict_action: Action | None = None  # Y, the verdict's action, when it was fresh
+    basis: Basis | None = None  # which MLLM output made Y
 
 
 CLOCK_SLACK_S = 1e-9  # [s] stream clocks summed from float steps land a hair short
@@ -130,10 +201,10 @@ def _contact_s(rule: RuleDecision) -> float | None:
 
 
 def _from_rule(rule: RuleDecision, why: str, config: ArbitrationConfig,
-               fresh: bool = True) -> Final:
+               fresh: bool = True, y: Action | None = None, basis: Basis | None = None) -> Final:
     return Final(action=rule.action, brake=rule.action is Action.EMERGENCY_BRAKING,
                  brake_signal=rule_signal(rule.action, config), source=Source.RULE,
-                 reason=why, verdict_fresh=fresh)
+                 reason=why, verdict_fresh=fresh, verdict_action=y, basis=basis)
 
 
 def arbitrate(rule: RuleDecision, verdict: Verdict | None = None, *,
@@ -147,41 +218,46 @@ def arbitrate(rule: RuleDecision, verdict: Verdict | None = None, *,
         return _from_rule(rule, f"rule: {x.value}, MLLM verdict stale "
                           f"({verdict.age_s:.2f} s old, fresh <= {config.mllm_fresh_s} s)", config,
                           fresh=False)
-    y = Action(verdict.response.action)
+    y, basis, outputs = verdict_action(verdict.response, config.brake_threshold)
     source = Source.MLLM_CACHED if verdict.cached else Source.MLLM
     word = "cached MLLM" if verdict.cached else "MLLM"
 
     def mllm_decides(why: str) -> Final:
         return Final(action=y, brake=y is Action.EMERGENCY_BRAKING,
                      brake_signal=float(verdict.response.brake_probability), source=source,
-                     reason=why, verdict_fresh=True)
+                     reason=f"{why} ({outputs})", verdict_fresh=True, verdict_action=y,
+                     basis=basis)
+
+    def rule_stands(why: str) -> Final:
+        return _from_rule(rule, f"{why} ({outputs})", config, y=y, basis=basis)
 
     contact = _contact_s(rule)
     if x is Action.EMERGENCY_BRAKING and contact is not None \
             and contact <= config.hard_brake_floor_s:
         if y is x:
             return mllm_decides(f"{word} confirms emergency_braking (contact in {contact:.2f} s)")
-        return _from_rule(rule, f"safety floor: contact in {contact:.2f} s <= "
-                          f"{config.hard_brake_floor_s} s, emergency_braking stands over the "
-                          f"{word}'s {y.value}", config)
+        return rule_stands(f"safety floor: contact in {contact:.2f} s <= "
+                           f"{config.hard_brake_floor_s} s, emergency_braking stands over the "
+                           f"{word}'s {y.value}")
     if y is x:
         return mllm_decides(f"{word} confirms {x.value}")
     if SEVERITY[y] > SEVERITY[x]:
         if not config.allow_escalation:
-            return _from_rule(rule, f"rule: {x.value}; {word} escalation to {y.value} disabled",
-                              config)
+            return rule_stands(f"rule: {x.value}; {word} escalation to {y.value} disabled")
         return mllm_decides(f"{word} escalates {x.value} -> {y.value}")
     if not config.allow_deescalation:
-        return _from_rule(rule, f"rule: {x.value}; {word} de-escalation to {y.value} disabled",
-                          config)
+        return rule_stands(f"rule: {x.value}; {word} de-escalation to {y.value} disabled")
+    if basis is not Basis.AGREE:
+        return rule_stands(f"rule: {x.value}; the {word}'s head and answer disagree, and a "
+                           f"split verdict may not lower it to {y.value}")
     judged = verdict.judged_action
     if not config.deescalate_unseen and judged is not None \
             and SEVERITY[Action(judged)] < SEVERITY[x]:
-        return _from_rule(rule, f"rule: {x.value}; the {word} judged a {Action(judged).value} "
-                          f"prompt and may not lower a worse one to {y.value}", config)
+        return rule_stands(f"rule: {x.value}; the {word} judged a {Action(judged).value} "
+                           f"prompt and may not lower a worse one to {y.value}")
     if not config.deescalate_unseen and judged is not None \
             and verdict.judged_agent_id != rule.critical_agent_id:
-        return _from_rule(rule, f"rule: {x.value} for {rule.critical_agent_id}; the {word} "
-                          f"judged {verdict.judged_agent_id or 'no agent'} and may not lower it "
-                          f"to {y.value}", config)
+        return rule_stands(f"rule: {x.value} for {rule.critical_agent_id}; the {word} "
+                           f"judged {verdict.judged_agent_id or 'no agent'} and may not lower it "
+                           f"to {y.value}")
     return mllm_decides(f"{word} de-escalates {x.value} -> {y.value}")

@@ -15,7 +15,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from proto import Mode
 
-from .arbitration import ArbitrationConfig
+from .arbitration import ArbitrationConfig, signal_problem
 
 __all__ = ["GatewaySettings"]
 
@@ -80,6 +80,7 @@ class GatewaySettings(BaseSettings):
     rule_signal_normal: float = _A["rule_signal_normal"]
     rule_signal_warning: float = _A["rule_signal_warning"]
     rule_signal_emergency: float = _A["rule_signal_emergency"]
+    brake_threshold: float = _A["brake_threshold"]
 
     # resilience
     breaker_failures: int = Field(3, ge=1, description="consecutive failures that open a "
@@ -113,10 +114,14 @@ class GatewaySettings(BaseSettings):
         "warning", description="uvicorn's log level")
 
     @model_validator(mode="after")
-    def _budget_leaves_room(self) -> GatewaySettings:
+    def _coherent(self) -> GatewaySettings:
         if self.margin_ms >= self.budget_ms:
             raise ValueError(f"margin_ms ({self.margin_ms}) must be below budget_ms "
                              f"({self.budget_ms})")
+        problem = signal_problem(self.rule_signal_normal, self.rule_signal_warning,
+                                 self.rule_signal_emergency, self.brake_threshold)
+        if problem:
+            raise ValueError(problem)
         return self
 
     @field_validator("mllm_url", "log_path", mode="before")

@@ -15,11 +15,14 @@ import json
 import os
 import threading
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pydantic_core import to_json
 
-__all__ = ["DecisionLog", "read_log"]
+if TYPE_CHECKING:
+    from .config import GatewaySettings
+
+__all__ = ["DecisionLog", "open_log", "read_log"]
 
 
 class DecisionLog:
@@ -108,3 +111,11 @@ def read_log(path: Path | str) -> list[dict[str, Any]]:
             except json.JSONDecodeError:
                 continue
     return records
+
+
+def open_log(settings: GatewaySettings) -> DecisionLog | None:
+    """The decision log the settings ask for (`log_path`, `log_flush_ms`, rotation), or None."""
+    if settings.log_path is None:
+        return None
+    return DecisionLog(settings.log_path, flush_ms=settings.log_flush_ms,
+                       max_bytes=settings.log_max_bytes, backups=settings.log_backups)

@@ -20,6 +20,14 @@ One request, against its deadline `received_at + budget_ms - margin_ms`:
    on to its own `mllm_deadline_ms`, and its verdict is kept for the stream's later requests
    while fresh (source mllm_cached).
 4. `gateway.arbitration.arbitrate`, then the decision is logged and counted, then answered.
+
+Time: `clock` (default `time.perf_counter`) stamps receipts and deadlines and drives the stream
+table's idle expiry and the breakers; the waits themselves are asyncio's (`asyncio.wait`,
+`asyncio.timeout`), on the event loop's time. The two must run together: the real clock with
+a real loop in production, or one simulated clock under a loop that jumps to its next timer
+(`sim.clock.SimLoop`), where a request's budget and an MLLM call's latency pass in simulated
+seconds, identically on any CPU. Stream-clock quantities (interval, freshness, window) come
+from the requests' timestamps.
 """
 
 from __future__ import annotations
@@ -48,7 +56,7 @@ from proto import (
     Scene,
 )
 
-from .arbitration import Verdict, arbitrate, is_fresh, mllm_due
+from .arbitration import Final, Verdict, arbitrate, is_fresh, mllm_due
 from .breaker import CircuitBreaker
 from .clients import LocalRuleClient, MllmClient, RuleClient, UpstreamError
 from .config import GatewaySettings
@@ -186,7 +194,7 @@ class DecideService:
             assert digest is not None
             record = self._record(request, response, request_id,
                                   digest if isinstance(digest, str) else digest.result(),
-                                  budget_ms, rule_fallback is not None, path)
+                                  budget_ms, rule_fallback is not None, path, final)
             try:
                 self._log.append(record)
             except OSError as exc:  # a full disk must not withhold a braking decision
@@ -226,6 +234,20 @@ class DecideService:
         self.metrics.rule_call(outcome).inc()
         decision = self._local.assess_now(scene)
         return decision, (self._clock() - t) * 1e3, FallbackReason.RULE_SERVICE_UNAVAILABLE
+
+    def wants_frame(self, request: DecideRequest, rule: RuleDecision) -> bool:
+        """Whether `request` (given without a frame) would use one: a frame the stream keeps
+        for its MLLM window, or the newest frame of a call it may send (the MLLM due after
+        `rule`, the request's rule decision). A client that pays to make frames (the
+        simulator renders them) may send only these: the windows are those it would get
+        sending a frame every time."""
+        if self._mllm is None:
+            return False
+        state = self.streams.peek(request.stream_id)
+        if state is None or (state.last_timestamp is not None
+                             and request.timestamp < state.last_timestamp):
+            return True  # a new stream or episode: its first frame
+        return state.keeps(request.timestamp) or self._wanted(state, request.timestamp, rule)
 
     def _wanted(self, state: StreamState, timestamp: float, rule: RuleDecision) -> bool:
         return mllm_due(rule.action, state.last_call, timestamp, self.settings.mllm_interval_s)
@@ -339,7 +361,7 @@ class DecideService:
 
     def _record(self, request: DecideRequest, response: DecideResponse, request_id: str | None,
                 digest: str, budget_ms: float, rule_local: bool,
-                path: _MllmPath) -> dict[str, Any]:
+                path: _MllmPath, final: Final) -> dict[str, Any]:
         rule, mllm = response.rule, response.mllm
         return {
             "request_id": request_id or uuid.uuid4().hex,
@@ -354,7 +376,8 @@ class DecideService:
             "mllm": None if mllm is None else {
                 "action": mllm.action, "brake_probability": mllm.brake_probability,
                 "model": mllm.model, "age_s": response.mllm_age_s,
-                "cached": response.source == "mllm_cached"},
+                "cached": response.source == "mllm_cached",
+                "verdict_action": final.verdict_action, "basis": final.basis},
             "mllm_call": path.call,
             "action": response.action,
             "brake": response.brake,

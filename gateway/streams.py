@@ -58,10 +58,16 @@ class StreamState:
         self.last_timestamp = timestamp
         if frame is None:
             return
+        keep = self.keeps(timestamp)
         self.newest = (timestamp, frame)
-        if self.window_frames > 1 and (not self.kept or timestamp - self.kept[-1][0]
-                                       >= self.spacing_s * SPACING_TOLERANCE):
+        if keep:
             self.kept.append(self.newest)
+
+    def keeps(self, timestamp: float) -> bool:
+        """Whether a frame at `timestamp` would be kept for the window (besides being the
+        newest): the first one, and then one every `spacing_s`."""
+        return self.window_frames > 1 and (not self.kept or timestamp - self.kept[-1][0]
+                                           >= self.spacing_s * SPACING_TOLERANCE)
 
     def window(self) -> tuple[list[str], float] | None:
         """(frames oldest first, newest frame's timestamp), or None before any frame."""
@@ -97,6 +103,10 @@ class StreamTable:
 
     def __contains__(self, stream_id: object) -> bool:
         return stream_id in self._streams
+
+    def peek(self, stream_id: str) -> StreamState | None:
+        """The stream's state if it is held, leaving it and the table as they are."""
+        return self._streams.get(stream_id)
 
     def get(self, stream_id: str) -> StreamState:
         """The stream's state (created if new), marked as just used."""

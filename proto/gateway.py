@@ -81,13 +81,25 @@ class DecideTimings(StrictModel):
 
 
 class DecideResponse(StrictModel):
+    """The final decision (docs/gateway.md, "Arbitration"). When the MLLM's verdict counts,
+    its action is read from both of its outputs: the braking head brakes (brake_probability
+    >= the gateway's brake_threshold: emergency_braking, the answer's words kept in `reason`),
+    the answer warns; an answer of emergency braking the head does not back is an early
+    warning, and such a split verdict never lowers the rule's action."""
+
     action: Action
-    brake: bool
-    brake_signal: float = Field(ge=0, le=1)
+    brake: bool = Field(description="true exactly when action is emergency_braking, and then "
+                        "exactly when brake_signal >= the gateway's brake_threshold")
+    brake_signal: float = Field(ge=0, le=1, description="the MLLM's brake_probability when its "
+                                "verdict decided (source mllm / mllm_cached), else the rule "
+                                "action's signal (0.0 / 0.4 / 1.0 by default)")
     source: Source
     fallback_reason: FallbackReason | None
     rule: RuleDecision
-    mllm: InferResponse | None
+    mllm: InferResponse | None = Field(description="the fresh verdict the arbitration "
+                                       "weighed (also when the rule's action stood)")
     mllm_age_s: float | None
     timings_ms: DecideTimings
-    reason: str | None = Field(None, description="why the final action is what it is")
+    reason: str | None = Field(None, description="why the final action is what it is: who "
+                               "decided (rule, MLLM), the rule's action, the verdict's head "
+                               "value and answer, and which of the two made the verdict")

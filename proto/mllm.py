@@ -53,8 +53,16 @@ class InferTimings(StrictModel):
 
 
 class InferResponse(StrictModel):
-    action: Action
-    brake_probability: float = Field(ge=0, le=1)
+    """The MLLM's two outputs. The gateway brakes on the head: `brake_probability` at or above
+    its `brake_threshold` (0.5) is emergency braking whatever `action` says; below it,
+    `action` stands, except that an emergency braking the head does not back is an early
+    warning (docs/gateway.md, "Head and answer")."""
+
+    action: Action = Field(description="the decision answer's meta-action (Text Generation): "
+                           "says whether to warn")
+    brake_probability: float = Field(ge=0, le=1, description="the braking head on the <AEB> "
+                                     "token's hidden state (the paper's BSG): says whether to "
+                                     "brake, against the gateway's brake_threshold")
     answers: Answers
     model: str
     batch_size: int = Field(ge=1)

@@ -3,9 +3,10 @@
     dual-aeb sim run --suite ncap --config rule --out runs/ncap-rule
     dual-aeb sim run --suite all --config dual --gateway-url http://127.0.0.1:8100 --out runs/x
 
-Without --gateway-url the decisions are made in-process by the same code (the rule library,
-the gateway's arbitration, the MLLM runner); with it, every decision goes to the live
-gateway over HTTP (`dual-aeb up`), carrying the rendered frame when the config uses the MLLM.
+Without --gateway-url the decisions are made in-process by the same code: the gateway's own
+DecideService on the simulated clock, with the rule library and the MLLM runner as its
+clients (`sim.dual`); with it, every decision goes to the live gateway over HTTP
+(`dual-aeb up`), carrying the rendered frame when the config uses the MLLM.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import argparse
 __all__ = ["add_arguments", "run"]
 
 CONFIGS = ("none", "rule", "mllm", "dual")
+PAPER_A100_LATENCY_S = 0.68  # [s] (sim.dual's; repeated so that the parser imports nothing)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -25,18 +27,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gateway-url", default=None,
                         help="decide over HTTP at this gateway (POST /v1/decide); default: "
                         "in-process")
-    parser.add_argument("--mllm-interval", type=float, default=2.5,
+    parser.add_argument("--mllm-interval", type=float, default=None,
                         help="[s] MLLM trigger interval in-process (the paper's 0.5 / 2.5 / 5 "
-                        "ablation); over HTTP the gateway's own --mllm-interval-s applies")
-    parser.add_argument("--mllm-latency", type=float, default=0.0,
-                        help="[s] simulated MLLM latency in-process (0.68: the paper's A100 "
-                        "decision-only)")
+                        "ablation; default: the gateway's mllm_interval_s, 2.5); over HTTP the "
+                        "gateway's own --mllm-interval-s applies")
+    parser.add_argument("--mllm-latency", type=float, default=PAPER_A100_LATENCY_S,
+                        help="[s] simulated MLLM latency in-process: a call's verdict is ready "
+                        "this long after it on the simulated clock (default: the paper's A100 "
+                        "decision-only latency; 0: at once, within the request)")
     parser.add_argument("--mllm-mode", choices=("signal", "decision", "full"),
-                        default="decision", help="in-process MLLM mode (the gateway's default: "
-                        "decision)")
+                        default=None, help="in-process MLLM mode (default: the gateway's "
+                        "mllm_mode, decision)")
     parser.add_argument("--hard-brake-floor", type=float, default=None,
                         help="[s] in-process arbitration's safety floor (default: the gateway's "
-                        "1.0; 0: the paper's pure behaviour)")
+                        "hard_brake_floor_s, 1.0; 0: the paper's pure behaviour)")
+    parser.add_argument("--brake-threshold", type=float, default=None,
+                        help="in-process: the MLLM brakes when its braking head reaches this "
+                        "(default: the gateway's brake_threshold, 0.5)")
+    parser.add_argument("--decision-log", default=None,
+                        help="in-process: write the gateway's decision log (JSON lines) here")
     parser.add_argument("--model", default=None, help="MLLM model dir (default: the tiny one)")
     parser.add_argument("--out", required=True, help="output directory")
     parser.add_argument("--seed", type=int, default=0)
@@ -46,12 +55,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--decision-hz", type=float, default=10.0)
     parser.add_argument("--frame-size", type=int, default=384, help="[px] square frames")
     parser.add_argument("--budget-ms", type=float, default=None,
-                        help="per-request budget sent to the gateway")
+                        help="[ms] per-request budget sent to the gateway (in-process: the "
+                        "gateway's budget_ms, 50)")
     parser.add_argument("--realtime", action="store_true",
                         help="pace the simulation to the wall clock (use with --gateway-url and "
                         "an MLLM: otherwise its latency is compressed)")
     parser.add_argument("--no-plots", action="store_true")
     parser.add_argument("--no-progress", action="store_true")
+
+
+def in_process_settings(args: argparse.Namespace):
+    """The gateway's settings for an in-process run: its defaults and environment, then
+    the flags that map onto them."""
+    from .dual import sim_settings
+
+    given = {"mllm_interval_s": args.mllm_interval, "mllm_mode": args.mllm_mode,
+             "hard_brake_floor_s": args.hard_brake_floor, "brake_threshold": args.brake_threshold,
+             "budget_ms": args.budget_ms, "log_path": args.decision_log}
+    return sim_settings(**{k: v for k, v in given.items() if v is not None})
 
 
 def make_decider(args: argparse.Namespace):
@@ -68,17 +89,10 @@ def make_decider(args: argparse.Namespace):
     if args.config == "rule":
         from .deciders import RuleDecider
         return RuleDecider()
-    import proto
-
     from .dual import DualDecider, InProcessMllm
-    mllm = InProcessMllm(args.model, mode=proto.Mode(args.mllm_mode))
-    arbitration = None
-    if args.hard_brake_floor is not None:
-        from gateway.arbitration import ArbitrationConfig
-        arbitration = ArbitrationConfig(hard_brake_floor_s=args.hard_brake_floor)
-    return DualDecider(mllm.infer, mllm_interval_s=args.mllm_interval,
-                       mllm_latency_s=args.mllm_latency, mllm_only=args.config == "mllm",
-                       arbitration_config=arbitration)
+    settings = in_process_settings(args)
+    return DualDecider(InProcessMllm(args.model), settings=settings,
+                       mllm_latency_s=args.mllm_latency, mllm_only=args.config == "mllm")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -111,9 +125,14 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if decider is not None:
             decider.close()
+    settings = getattr(decider, "settings", None)  # the in-process gateway's
     meta = {"decider": ("http " + args.gateway_url) if args.gateway_url and decider
-            else "in-process", "mllm_interval_s": args.mllm_interval,
-            "mllm_latency_s": args.mllm_latency, "mllm_mode": args.mllm_mode,
+            else "in-process",
+            "mllm_interval_s": settings.mllm_interval_s if settings else args.mllm_interval,
+            "mllm_latency_s": args.mllm_latency,
+            "mllm_mode": settings.mllm_mode.value if settings else args.mllm_mode,
+            "brake_threshold": settings.brake_threshold if settings else None,
+            "hard_brake_floor_s": settings.hard_brake_floor_s if settings else None,
             "seed": args.seed,
             "decision_hz": args.decision_hz, "realtime": args.realtime,
             "wall_s": round(time.perf_counter() - t0, 2)}

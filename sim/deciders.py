@@ -3,11 +3,13 @@
 - `RuleDecider`: the rule AEB in-process (`services.rule_aeb.assess`), as the gateway's rule
   path answers when no MLLM verdict applies.
 - `HttpDecider`: the live gateway, `POST {gateway_url}/v1/decide` over real HTTP (httpx).
-- `DualDecider` (`sim.dual`): rule + MLLM in-process through the gateway's pure
-  arbitration; `mllm_only=True` lets the MLLM decide alone (the `mllm` configuration).
+- `DualDecider` (`sim.dual`): rule + MLLM in-process through the gateway's own
+  `DecideService` on the simulated clock; `mllm_only=True` lets the MLLM decide alone (the
+  `mllm` configuration).
 
-Frames travel as base64 PNG. A decider says whether it wants frames (`wants_frame(t)`), so
-the runner renders only then.
+Frames travel as base64 PNG. A decider says whether a request wants its frame
+(`wants_frame(request)`, asked with the request still frameless), so the runner renders only
+then.
 """
 
 from __future__ import annotations
@@ -23,8 +25,9 @@ __all__ = ["Decider", "HttpDecider", "RuleDecider", "response_from_rule"]
 class Decider(Protocol):
     name: str
 
-    def wants_frame(self, t: float) -> bool:
-        """Whether the request at stream time `t` [s] should carry the rendered frame."""
+    def wants_frame(self, request: proto.DecideRequest) -> bool:
+        """Whether `request` (its stream, timestamp and scene; no frame yet) should carry the
+        rendered frame."""
         ...
 
     def decide(self, request: proto.DecideRequest) -> proto.DecideResponse: ...
@@ -58,7 +61,7 @@ class RuleDecider:
         self._assess = assess
         self._config = config or RuleConfig()
 
-    def wants_frame(self, t: float) -> bool:
+    def wants_frame(self, request: proto.DecideRequest) -> bool:
         return False
 
     def decide(self, request: proto.DecideRequest) -> proto.DecideResponse:
@@ -87,7 +90,7 @@ class HttpDecider:
         self._client = client if client is not None else httpx.Client(
             base_url=gateway_url.rstrip("/"), timeout=timeout_s)
 
-    def wants_frame(self, t: float) -> bool:
+    def wants_frame(self, request: proto.DecideRequest) -> bool:
         return self._with_frames
 
     def decide(self, request: proto.DecideRequest) -> proto.DecideResponse:

@@ -1,33 +1,54 @@
-"""Rule + MLLM in-process: the gateway's pure arbitration over an in-process MLLM.
+"""Rule + MLLM in-process: the gateway's own `DecideService`, on the simulated clock.
 
-When to ask the MLLM is the gateway's own policy (`gateway.arbitration.mllm_due`): when
-the rule's action is not normal, or when `mllm_interval_s` (stream clock) has passed since
-the last call; its window is the last `window_frames` frames about `window_span_s` wide, oldest
-first. In-process the answer is computed synchronously and becomes available
-`mllm_latency_s` later on the *simulated* clock (0: at once), so results do not depend on
-this machine's speed. `mllm_only=True` is the `mllm` configuration: the MLLM decides alone
-(no AEB-Prompt, no rule action; normal until its first verdict).
+    decider = DualDecider(InProcessMllm(), mllm_latency_s=0.68)   # or any InferRequest -> answer
+    response = decider.decide(decide_request)                     # what the gateway would answer
+
+Every decision is `gateway.service.DecideService.decide`, the code behind `POST /v1/decide`:
+its stream table (frame window, the MLLM policy, the one call in flight, cached verdicts), its
+budget, breakers, arbitration and decision log. Its clients are in-process: the rule library
+(`services.rule_aeb.assess`, as `gateway.clients.LocalRuleClient`) and the MLLM runner behind
+`SimulatedMllm`, whose verdict for a call made at simulated time t is ready at t +
+`mllm_latency_s`. The service and its event loop run on a `sim.clock.SimClock` that the
+simulation moves: before the request stamped t, every timer due by t has run (so a verdict
+due by then has landed), and the request's own waits (its budget) jump the clock instead of
+taking wall time. Decisions therefore do not depend on this machine's speed.
+
+`mllm_only=True` is the `mllm` configuration: the MLLM decides alone. The same service runs
+with a rule client that never sees a hazard (`NO_RULE`: normal, no AEB-Prompt), so the MLLM is
+asked every `mllm_interval_s` with no prompt and its verdict decides while fresh (normal
+until the first one).
 """
 
 from __future__ import annotations
 
+import asyncio
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from typing import Any
 
 import proto
+from gateway.clients import LocalRuleClient
+from gateway.config import GatewaySettings
+from gateway.decision_log import open_log
+from gateway.service import DecideService
+from services.rule_aeb import RuleConfig, assess
 
-from .deciders import response_from_rule
+from .clock import SimClock, SimLoop
 
-__all__ = ["DualDecider", "InProcessMllm"]
+__all__ = ["NO_RULE", "PAPER_A100_LATENCY_S", "DualDecider", "InProcessMllm", "SimulatedMllm",
+           "sim_settings"]
+
+PAPER_A100_LATENCY_S = 0.68  # [s] the paper's decision-only latency on an A100
+
+Infer = Callable[[proto.InferRequest], proto.InferResponse]  # /v1/infer as a function
 
 
 class InProcessMllm:
     """The MLLM service's model runner without the web shell (the embedded tiny model by
-    default, built into the service's cache directory on first use)."""
+    default, built into the service's cache directory on first use); answers in the
+    request's mode."""
 
-    def __init__(self, model_dir: str | None = None, mode: proto.Mode = proto.Mode.DECISION,
-                 max_new_tokens: int = 32) -> None:
+    def __init__(self, model_dir: str | None = None, max_new_tokens: int = 32) -> None:
         try:
             from services.mllm_aeb.config import default_cache_dir
             from services.mllm_aeb.frames import decode_frames
@@ -41,17 +62,18 @@ class InProcessMllm:
         path = model_dir or str(ensure_tiny(default_cache_dir()))
         self._model = DualAEBModel.from_pretrained(path)
         self._runner = ModelRunner(self._model, max_new_tokens=max_new_tokens)
-        self._decode, self._job, self._mode = decode_frames, Job, mode
+        self._decode, self._job = decode_frames, Job
 
     @property
     def name(self) -> str:
         return self._runner.name
 
-    def infer(self, frames: list[str], aeb_prompt: str) -> proto.InferResponse:
+    def __call__(self, request: proto.InferRequest) -> proto.InferResponse:
         t0 = time.perf_counter()
-        pixels = self._decode(frames, self._runner.preprocessing, max_frames=32,
+        pixels = self._decode(request.frames, self._runner.preprocessing, max_frames=32,
                               max_pixels=4096 * 4096)
-        result = self._runner.run_batch([self._job(pixels, aeb_prompt, self._mode)])[0]
+        job = self._job(pixels, request.aeb_prompt, proto.Mode(request.mode))
+        result = self._runner.run_batch([job])[0]
         return proto.InferResponse(
             action=result.action, brake_probability=min(1.0, max(0.0, result.brake_probability)),
             answers=proto.Answers(scenario=result.answers.get("scenario"),
@@ -61,113 +83,105 @@ class InProcessMllm:
             timings_ms=proto.InferTimings(queue=0.0, compute=(time.perf_counter() - t0) * 1e3))
 
 
-Infer = Callable[[list[str], str], proto.InferResponse]
+class SimulatedMllm:
+    """A `gateway.clients.MllmClient` over an in-process `infer`: the answer is computed
+    when the call is made (on the frames of that moment) and returned `latency_s` later on
+    the event loop's clock; a latency past the call's own timeout times out, as over HTTP."""
+
+    def __init__(self, infer: Infer, latency_s: float) -> None:
+        if latency_s < 0:
+            raise ValueError("latency_s must be >= 0")
+        self._infer, self.latency_s = infer, latency_s
+
+    async def infer(self, request: proto.InferRequest, *,
+                    timeout_s: float) -> proto.InferResponse:
+        response = self._infer(request)
+        if self.latency_s > 0:
+            await asyncio.sleep(self.latency_s)
+        return response
+
+    async def aclose(self) -> None:
+        return None
 
 
-@dataclass
-class _Pending:
-    ready_at: float  # [s] stream clock
-    response: proto.InferResponse
-    window_end: float  # [s] newest frame it saw
-    judged: proto.Action
-    judged_agent_id: str | None = None
+class _LastScene:
+    """A rule `assess` that remembers its last scene's decision: `wants_frame` asks for it
+    just before the service does, for the same scene object."""
+
+    def __init__(self, assess: Callable[[proto.Scene], proto.RuleDecision]) -> None:
+        self._assess = assess
+        self._scene: proto.Scene | None = None
+        self._decision: proto.RuleDecision | None = None
+
+    def __call__(self, scene: proto.Scene) -> proto.RuleDecision:
+        if scene is not self._scene or self._decision is None:
+            self._scene, self._decision = scene, self._assess(scene)
+        return self._decision
+
+
+NO_RULE = proto.RuleDecision(
+    action=proto.Action.NORMAL, brake=False, time_to_collision=None, trigger_times=[],
+    critical_agent_id=None, aeb_prompt="", compute_ms=0.0,
+    reason=proto.Reason(rule="none"), policy="graded")  # the `mllm` configuration's "rule"
+
+
+def sim_settings(**overrides: Any) -> GatewaySettings:
+    """The gateway's settings for an in-process run: `GatewaySettings` (defaults, then the
+    `DUAL_AEB_GATEWAY_*` environment, then `overrides`), with no decision log unless
+    `log_path` is given."""
+    return GatewaySettings(**{"log_path": None, **overrides})
 
 
 class DualDecider:
-    def __init__(self, infer: Infer, *, mllm_interval_s: float = 2.5,
-                 mllm_latency_s: float = 0.0, window_frames: int = 5,
-                 window_span_s: float = 1.6, mllm_only: bool = False, rule_config=None,
-                 arbitration_config=None) -> None:
-        from gateway.arbitration import ArbitrationConfig, Verdict, arbitrate, mllm_due
-        from services.rule_aeb import RuleConfig, assess
+    """A `sim.deciders.Decider` that asks the gateway's `DecideService` in-process.
+
+    `settings`: the gateway's (`sim_settings()` by default: its interval, window, mode,
+    budget, arbitration, brake threshold, decision log). A new service, clock and stream
+    per episode (`reset`), so a scenario's decisions depend on that scenario alone."""
+
+    def __init__(self, infer: Infer, *, settings: GatewaySettings | None = None,
+                 mllm_latency_s: float = PAPER_A100_LATENCY_S, mllm_only: bool = False,
+                 rule_config: RuleConfig | None = None) -> None:
         self.name = "mllm" if mllm_only else "dual"
-        self._infer = infer
-        self._assess, self._rule_cfg = assess, rule_config or RuleConfig()
-        self._arbitrate, self._verdict_cls, self._due = arbitrate, Verdict, mllm_due
-        self._arb_cfg = arbitration_config or ArbitrationConfig()
-        self.interval, self.latency = mllm_interval_s, mllm_latency_s
-        self.window_frames, self.span = window_frames, window_span_s
-        self.mllm_only = mllm_only
-        self.spacing = window_span_s / max(window_frames - 1, 1)
+        self.settings = settings if settings is not None else sim_settings()
+        self.mllm = SimulatedMllm(infer, mllm_latency_s)
+        if mllm_only:
+            self._rule = LocalRuleClient(lambda scene: NO_RULE)
+        else:
+            config = rule_config or RuleConfig()
+            self._rule = LocalRuleClient(_LastScene(lambda scene: assess(scene, config)))
+        self._loop: SimLoop | None = None
+        self.service: DecideService | None = None
         self.reset()
 
     def reset(self) -> None:
-        self._frames: list[tuple[float, str]] = []
-        self._last_call: float | None = None
-        self._pending: _Pending | None = None
-        self._verdict: _Pending | None = None
+        self.close()
+        self.clock = SimClock()
+        self._loop = SimLoop(self.clock)
+        self.service = DecideService(self.settings, rule=self._rule, local_rule=self._rule,
+                                     mllm=self.mllm, log=open_log(self.settings),
+                                     clock=self.clock)
 
-    def wants_frame(self, t: float) -> bool:
-        """Frames on the window's spacing grid (and the first one)."""
-        if not self._frames:
-            return True
-        return t - self._frames[-1][0] >= 0.9 * self.spacing
-
-    def _window(self) -> tuple[list[str], float] | None:
-        if not self._frames:
-            return None
-        kept = self._frames[-self.window_frames:]
-        return [f for _, f in kept], kept[-1][0]
+    def wants_frame(self, request: proto.DecideRequest) -> bool:
+        """The frames the service would use (`DecideService.wants_frame`): its windows are
+        those of a frame on every request, as the AD stack sends them, for fewer renders (one
+        in four at 10 Hz while the rules see no hazard)."""
+        assert self.service is not None
+        return self.service.wants_frame(request, self._rule.assess_now(request.scene))
 
     def decide(self, request: proto.DecideRequest) -> proto.DecideResponse:
-        t0 = time.perf_counter()
-        t = request.timestamp
-        if request.frame is not None:
-            self._frames.append((t, request.frame))
-            self._frames = self._frames[-self.window_frames:]
-        rule = self._assess(request.scene, self._rule_cfg)
-        if self._pending is not None and t >= self._pending.ready_at - 1e-9:
-            self._verdict, self._pending = self._pending, None
-        fresh_now = False
-        wanted = self._due(proto.Action.NORMAL if self.mllm_only else rule.action,
-                           self._last_call, t, self.interval)
-        window = self._window()
-        mllm_ms = None
-        if wanted and self._pending is None and window is not None:
-            frames, end = window
-            prompt = "" if self.mllm_only else rule.aeb_prompt
-            tm = time.perf_counter()
-            resp = self._infer(frames, prompt)
-            mllm_ms = (time.perf_counter() - tm) * 1e3
-            self._last_call = t
-            job = _Pending(t + self.latency, resp, end, proto.Action(rule.action),
-                           rule.critical_agent_id)
-            if self.latency <= 0:
-                self._verdict, fresh_now = job, True
-            else:
-                self._pending = job
-        v = self._verdict
-        verdict = None
-        if v is not None:
-            verdict = self._verdict_cls(v.response, t - v.window_end, cached=not fresh_now,
-                                        judged_action=None if self.mllm_only else v.judged,
-                                        judged_agent_id=v.judged_agent_id)
-        total = (time.perf_counter() - t0) * 1e3
-        if self.mllm_only:
-            return self._mllm_alone(rule, verdict, total, mllm_ms)
-        final = self._arbitrate(rule, verdict, config=self._arb_cfg)
-        return proto.DecideResponse(
-            action=final.action, brake=final.brake, brake_signal=final.brake_signal,
-            source=final.source, fallback_reason=None, rule=rule,
-            mllm=v.response if (v is not None and fresh_now) else None,
-            mllm_age_s=round(verdict.age_s, 6) if verdict is not None else None,
-            timings_ms=proto.DecideTimings(rule=rule.compute_ms, mllm=mllm_ms, total=total),
-            reason=final.reason)
-
-    def _mllm_alone(self, rule, verdict, total, mllm_ms) -> proto.DecideResponse:
-        if verdict is None or verdict.age_s > self._arb_cfg.mllm_fresh_s:
-            return response_from_rule(rule.model_copy(update={"action": proto.Action.NORMAL,
-                                                              "brake": False}), total,
-                                      reason="mllm only: no fresh verdict, normal")
-        y = proto.Action(verdict.response.action)
-        return proto.DecideResponse(
-            action=y, brake=y is proto.Action.EMERGENCY_BRAKING,
-            brake_signal=float(verdict.response.brake_probability),
-            source=proto.Source.MLLM_CACHED if verdict.cached else proto.Source.MLLM,
-            fallback_reason=None, rule=rule, mllm=None if verdict.cached else verdict.response,
-            mllm_age_s=round(verdict.age_s, 6),
-            timings_ms=proto.DecideTimings(rule=rule.compute_ms, mllm=mllm_ms, total=total),
-            reason=f"mllm only: {y.value}")
+        """The gateway's answer to `request`, on the simulated clock at its timestamp."""
+        assert self._loop is not None and self.service is not None
+        self._loop.run_until_idle(request.timestamp)  # calls due by now have answered
+        return self._loop.run_until_complete(self.service.decide(request))
 
     def close(self) -> None:
-        pass
+        if self._loop is None:
+            return
+        loop, self._loop = self._loop, None
+        try:
+            if self.service is not None:
+                loop.run_until_complete(self.service.aclose())
+        finally:
+            self.service = None
+            loop.close()

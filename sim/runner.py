@@ -142,14 +142,16 @@ def run_scenario(scenario: Scenario, decider: Decider | None, config: RunnerConf
             accel_cmd, steer_cmd = plan.accel, plan.steer
             record = None
             if decider is not None:
-                frame = None
-                if decider.wants_frame(world.t):
+                request = proto.DecideRequest(stream_id=stream_id, timestamp=round(world.t, 6),
+                                              scene=to_scene(snap.ego, seen, plan))
+                if decider.wants_frame(request):
                     if camera is None:
                         from sim.render import FrontCamera  # rendering only when wanted
                         camera = FrontCamera(cfg.frame_width, cfg.frame_height)
-                    frame = camera.render_b64(setup.road, snap)
-                request = proto.DecideRequest(stream_id=stream_id, timestamp=round(world.t, 6),
-                                              scene=to_scene(snap.ego, seen, plan), frame=frame)
+                    request = proto.DecideRequest(stream_id=stream_id,
+                                                  timestamp=request.timestamp,
+                                                  scene=request.scene,
+                                                  frame=camera.render_b64(setup.road, snap))
                 t0 = time.perf_counter()
                 resp = decider.decide(request)
                 lat = (time.perf_counter() - t0) * 1e3

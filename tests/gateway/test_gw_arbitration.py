@@ -8,14 +8,28 @@ import sys
 import pytest
 from gw_helpers import REPO, infer_response, rule_decision
 
-from gateway.arbitration import ArbitrationConfig, Verdict, arbitrate, rule_signal
+from gateway.arbitration import (
+    ArbitrationConfig,
+    Basis,
+    Verdict,
+    arbitrate,
+    rule_signal,
+    verdict_action,
+)
+from gateway.config import GatewaySettings
 from proto import Action, Source
 
 N, W, E = "normal", "early_warning", "emergency_braking"
 
 
-def verdict(action: str, p: float = 0.5, *, age: float = 0.1, cached: bool = False,
+def agreeing(action: str) -> float:
+    """A head probability that agrees with the answer at the default threshold (0.5)."""
+    return 0.7 if action == E else 0.2
+
+
+def verdict(action: str, p: float | None = None, *, age: float = 0.1, cached: bool = False,
             judged: str | None = None, agent: str | None = "veh-7") -> Verdict:
+    p = agreeing(action) if p is None else p
     return Verdict(infer_response(action, p), age, cached=cached,
                    judged_action=None if judged is None else Action(judged),
                    judged_agent_id=agent)
@@ -42,13 +56,14 @@ TABLE = [
 @pytest.mark.parametrize(("rule_action", "ttc", "mllm_action", "final", "source"), TABLE)
 def test_table(rule_action: str, ttc: float | None, mllm_action: str, final: str,
                source: Source) -> None:
-    out = arbitrate(rule_decision(rule_action, ttc), verdict(mllm_action, 0.7))
+    p = agreeing(mllm_action)
+    out = arbitrate(rule_decision(rule_action, ttc), verdict(mllm_action, p))
     assert out.action == final
     assert out.source == source
     assert out.brake is (final == E)
-    assert out.verdict_fresh
+    assert out.verdict_fresh and out.basis is Basis.AGREE and out.verdict_action == mllm_action
     if source is Source.MLLM:
-        assert out.brake_signal == 0.7
+        assert out.brake_signal == p
     else:
         assert out.brake_signal == 1.0
         assert "safety floor" in out.reason
@@ -76,7 +91,7 @@ def test_floor_uses_the_infraction_time_without_a_ttc() -> None:
 
 
 def test_cached_verdict_says_so() -> None:
-    out = arbitrate(rule_decision(N), verdict(W, 0.4, cached=True, age=1.2))
+    out = arbitrate(rule_decision(N), verdict(W, cached=True, age=1.2))
     assert (out.action, out.source) == (W, Source.MLLM_CACHED)
     assert "cached" in out.reason
 
@@ -163,3 +178,71 @@ def test_mllm_is_due_on_hazards_and_every_interval_on_a_float_stream_clock() -> 
     for _ in range(50):  # 50 frames of 0.05 s: 3.4999999999999956, a hair short of 3.5
         clock += 0.05
     assert clock < 3.5 and mllm_due(N, 1.0, clock, 2.5)
+
+
+# The MLLM's two outputs: the braking head (p against brake_threshold) and the answer's
+# meta-action. (answer, p, the verdict's action, which output made it)
+HEAD_AND_ANSWER = [
+    (N, 0.7, E, Basis.HEAD_BRAKES),  # the head brakes over a calm answer
+    (W, 0.7, E, Basis.HEAD_BRAKES),
+    (E, 0.7, E, Basis.AGREE),
+    (N, 0.2, N, Basis.AGREE),
+    (W, 0.2, W, Basis.AGREE),
+    (E, 0.2, W, Basis.HEAD_WITHHOLDS),  # the answer brakes, the head does not: a warning
+]
+
+
+@pytest.mark.parametrize(("answer", "p", "action", "basis"), HEAD_AND_ANSWER)
+def test_the_head_brakes_and_the_answer_warns(answer: str, p: float, action: str,
+                                              basis: Basis) -> None:
+    assert verdict_action(infer_response(answer, p), 0.5)[:2] == (action, basis)
+    # under a calm rule the verdict decides: brake and brake_signal both follow the head
+    out = arbitrate(rule_decision(N), verdict(answer, p))
+    assert (out.action, out.source, out.basis) == (action, Source.MLLM, basis)
+    assert out.brake is (p >= 0.5) and out.brake_signal == p
+    said = {Basis.HEAD_BRAKES: f"brakes over the answer's {answer}",
+            Basis.HEAD_WITHHOLDS: "withholds the answer's emergency_braking",
+            Basis.AGREE: "answer agree" if answer == E else f"answer {answer}"}[basis]
+    assert said in out.reason and f"head {p:.2f}" in out.reason, out.reason
+
+
+def test_the_threshold_is_reached_at_equality_and_is_a_setting() -> None:
+    assert verdict_action(infer_response(N, 0.5), 0.5)[0] == E
+    assert verdict_action(infer_response(N, 0.4999), 0.5)[0] == N
+    strict = ArbitrationConfig(brake_threshold=0.8, rule_signal_warning=0.4)
+    assert arbitrate(rule_decision(N), verdict(N, 0.7), config=strict).action == N
+    assert arbitrate(rule_decision(N), verdict(N, 0.8), config=strict).action == E
+    settings = GatewaySettings(log_path=None, brake_threshold=0.8)
+    assert settings.arbitration.brake_threshold == 0.8
+
+
+def test_a_split_verdict_never_lowers_the_rule() -> None:
+    """Rule and answer say emergency braking, the head alone does not: the brake stands
+    (whatever the floor), and it is said why."""
+    out = arbitrate(rule_decision(E, 1.5), verdict(E, 0.2, judged=E),
+                    config=ArbitrationConfig(hard_brake_floor_s=0.0))
+    assert (out.action, out.source, out.brake, out.brake_signal) == (E, Source.RULE, True, 1.0)
+    assert (out.verdict_action, out.basis) == (W, Basis.HEAD_WITHHOLDS)
+    assert "disagree" in out.reason and "withholds" in out.reason
+    # the same verdict raises a calm rule to a warning, and confirms a rule warning
+    assert arbitrate(rule_decision(N), verdict(E, 0.2)).action == W
+    assert arbitrate(rule_decision(W, 2.5), verdict(E, 0.2)).source == Source.MLLM
+    # with the outputs agreeing, the same rule brake is lowered (the face on the truck)
+    assert arbitrate(rule_decision(E, 1.5), verdict(W, 0.2, judged=E)).action == W
+
+
+def test_head_brakes_confirms_a_rule_brake_under_the_floor() -> None:
+    out = arbitrate(rule_decision(E, 0.8), verdict(N, 0.9))
+    assert (out.action, out.source, out.basis) == (E, Source.MLLM, Basis.HEAD_BRAKES)
+    assert "confirms" in out.reason and "answer's normal" in out.reason
+
+
+@pytest.mark.parametrize("bad", [{"brake_threshold": 0.4}, {"brake_threshold": 0.3},
+                                 {"rule_signal_emergency": 0.45},
+                                 {"rule_signal_normal": 0.6, "rule_signal_warning": 0.6}])
+def test_rule_signals_stay_on_their_side_of_the_threshold(bad: dict) -> None:
+    """brake is always brake_signal >= brake_threshold: settings that break it are refused."""
+    with pytest.raises(ValueError, match="brake_threshold"):
+        ArbitrationConfig(**bad)
+    with pytest.raises(ValueError, match="brake_threshold"):
+        GatewaySettings(log_path=None, **bad)

@@ -52,3 +52,11 @@ def test_invalid_settings_are_refused() -> None:
 def test_window_spacing() -> None:
     assert GatewaySettings().window_spacing_s == pytest.approx(0.4)
     assert GatewaySettings(window_frames=1).window_spacing_s == 1.6
+
+
+def test_the_brake_threshold_is_one_setting(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Default 0.5, the environment, the flag; the arbitration reads the same value."""
+    assert GatewaySettings().arbitration.brake_threshold == 0.5
+    monkeypatch.setenv("DUAL_AEB_GATEWAY_BRAKE_THRESHOLD", "0.6")
+    assert parse().arbitration.brake_threshold == 0.6
+    assert parse("--brake-threshold", "0.7").arbitration.brake_threshold == 0.7

@@ -324,3 +324,28 @@ def test_tight_budgets_do_not_open_the_rule_breaker() -> None:
         assert svc.rule_breaker.state == 2
         await svc.aclose()
     run(body)
+
+
+def test_wants_frame_names_the_frames_a_stream_would_use() -> None:
+    """Kept for the window (every window_span_s / (window_frames - 1) = 0.4 s) or the newest
+    of a call the request may send; nothing without an MLLM."""
+    async def body() -> None:
+        calm, hazard = rule_decision("normal"), rule_decision("early_warning", 2.5)
+        assert not service(mllm=None).wants_frame(request("car", 0.0, frame=None), hazard)
+        svc = service(mllm=FakeMllm("normal"))
+        assert svc.wants_frame(request("car", 0.0, frame=None), calm)  # a new stream
+        assert "car" not in svc.streams  # asking changes nothing
+        wanted = []
+        for i in range(10):  # the rules calm: frames on the window's grid only
+            t = round(0.1 * i, 1)
+            if svc.wants_frame(request("car", t, frame=None), calm):
+                wanted.append(t)
+                await svc.decide(request("car", t))
+            else:
+                await svc.decide(request("car", t, frame=None))
+        assert wanted == [0.0, 0.4, 0.8]
+        assert len(svc.streams.peek("car").kept) == 3
+        assert svc.wants_frame(request("car", 0.1, frame=None), hazard)  # the MLLM is due
+        assert svc.wants_frame(request("car", 2.5, frame=None), calm)  # the interval is due
+        await svc.aclose()
+    run(body)
