@@ -42,7 +42,7 @@ __all__ = ["GENERATOR_VERSION", "BuildConfig", "Candidate", "build", "run_episod
 
 GENERATOR_VERSION = "sim-data-1"
 CLASSES = (proto.Action.EMERGENCY_BRAKING, proto.Action.EARLY_WARNING, proto.Action.NORMAL)
-PER_EPISODE = {proto.Action.EMERGENCY_BRAKING: 5, proto.Action.EARLY_WARNING: 3,
+PER_EPISODE = {proto.Action.EMERGENCY_BRAKING: 5, proto.Action.EARLY_WARNING: 5,
                proto.Action.NORMAL: 4}
 WRONG_SHARE = 0.5  # the paper: half the training prompts carry a wrong initial decision
 RULE_HORIZON = 3.0  # [s] the rule AEB's horizon, as its prompts state it
@@ -57,7 +57,7 @@ class BuildConfig:
     frames: int = 5  # per window
     frame_size: int = 384  # [px] square, as the closed loop renders
     frame_spacing_s: float = 0.4  # [s] between a window's frames: 5 frames span 1.6 s
-    stride_ticks: int = 4  # decision ticks between candidate moments
+    stride_ticks: int = 2  # decision ticks between candidate moments
     test_share: float = 0.1  # of episodes
     workers: int = 1
     round_size: int = 32  # episodes per round (fixed, so results do not depend on workers)

@@ -51,8 +51,10 @@ FAMILIES: dict[str, tuple[float, str | None]] = {
 HAZARD_FREE = {"paper-face-truck", "poster-bus", "free-cruise", "free-follow", "free-parked",
                "free-traffic", "free-junction-green", "free-junction-red"}
 MAX_EPISODE_S = 16.0  # [s] later moments add only more cruising
+MAX_FREE_S = 8.0  # [s] hazard-free drives give normal moments only: a shorter drive suffices
+LONG_FREE = {"free-junction-green", "free-junction-red"}  # their event comes late
 WEATHER_P = {"sunny": 0.4, "rainy": 0.2, "snowy": 0.15, "foggy": 0.25}
-NIGHT_P, URBAN_P, RULE_POLICY_P = 0.35, 0.5, 0.4
+NIGHT_P, URBAN_P, RULE_POLICY_P = 0.35, 0.5, 0.3
 PAINT = ("white", "black", "silver", "red", "blue", "yellow", "green", "orange")
 CLOTHES = ("blue", "red", "green", "yellow", "black", "white", "orange")
 # (label, length, width, height) of the vehicle targets
@@ -187,7 +189,8 @@ def build_setup(spec: EpisodeSpec) -> Setup:
                                     color=str(rng.choice(PAINT)), length=5.0, width=2.0,
                                     height=2.3))
     setup.actors.extend(_background(setup, rng, conflict))
-    setup.time_limit = min(setup.time_limit, MAX_EPISODE_S)
+    cap = MAX_FREE_S if not spec.hazard and spec.family not in LONG_FREE else MAX_EPISODE_S
+    setup.time_limit = min(setup.time_limit, cap)
     return setup
 
 

@@ -4,7 +4,8 @@ World at `world_hz`, the AD stack at `decision_hz` (perception of the world `lat
 then the planner), as in `sim.runner`. The `policy` says who brakes: `none`, the AD stack
 alone (it drives into its blind spots), or `rule`, the rule AEB acting on its own decisions
 (the ego then brakes, so the data also shows what a braking ego sees). Every tick keeps what
-the data needs: the true snapshot, the perceived scene and the rule AEB's decision on it.
+the data needs: the true snapshot, the perceived scene and the rule AEB's decision on it. An episode ends at a collision, at the route's end, at the time
+limit, or once the ego has stood still for STOP_END_S.
 
 `contact_ahead` forks the episode (a deep copy, random generator included, so the episode
 itself is untouched) and runs the fork on with the AD stack alone: its first collision is the
@@ -32,6 +33,9 @@ from sim.world import Snapshot
 __all__ = ["Episode", "Policy", "Tick"]
 
 Policy = Literal["none", "rule"]
+STOPPED_SPEED = 0.05  # [m/s]
+STOP_END_S = 1.5  # [s] standing this long ends an episode (Euro NCAP: the test ends when the
+# VUT stops); what follows repeats the same picture
 
 
 @dataclass(frozen=True)
@@ -74,6 +78,7 @@ class Episode:
         self.hold_until = -1.0  # [s] AEB standstill hold
         self.over = False
         self.bounded = True  # False: only a collision ends it (a counterfactual fork)
+        self.stopped_since: float | None = None  # [s] when the ego last came to a stop
 
     @property
     def collided(self) -> bool:
@@ -120,8 +125,14 @@ class Episode:
         if self.collided or not self.bounded:
             return self.collided
         ego = self.world.ego.state
+        if ego.speed > STOPPED_SPEED:
+            self.stopped_since = None
+        elif self.stopped_since is None:
+            self.stopped_since = self.world.t
         return (ego.x - self.start_x >= self.setup.route_length
-                or self.world.t >= self.setup.time_limit)
+                or self.world.t >= self.setup.time_limit
+                or (self.stopped_since is not None
+                    and self.world.t - self.stopped_since >= STOP_END_S))
 
     def _anything_reachable(self, within: float) -> bool:
         """Whether any actor could still touch the ego within `within` seconds (a bound:
