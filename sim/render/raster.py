@@ -9,8 +9,8 @@ The `Environment` tones it all: night darkens everything but lamps (tail lights 
 brake lights glow brighter, oncoming headlights shine, the ego's headlights light the road
 ahead), rain and snow grey the sky and add streaks or flakes, snow whitens the verges, fog
 fades colours towards grey with distance; urban scenes stand buildings behind the sidewalks.
-Precipitation is drawn from a generator seeded by the snapshot's time, so a frame stays a
-function of (road, snapshot, environment).
+Precipitation is drawn from a generator seeded by the camera's seed and the snapshot's time,
+so a frame stays a function of (road, snapshot, environment, seed).
 """
 
 from __future__ import annotations
@@ -76,9 +76,12 @@ def _shade(rgb: tuple[int, int, int], k: float) -> tuple[int, int, int]:
 class FrontCamera:
     def __init__(self, width: int = 384, height: int = 384,
                  camera: PinholeCamera | None = None,
-                 environment: Environment | None = None) -> None:
+                 environment: Environment | None = None, seed: int = 0) -> None:
+        """`seed`: of the precipitation pattern (with the frame's time), so two episodes'
+        rain differs while one episode's frames stay reproducible."""
         self.camera = camera or PinholeCamera(width, height)
         self.env = environment or Environment()
+        self.seed = seed
         self._dist = 0.0  # [m] distance of the item being drawn (for night and fog)
         self._buildings: dict[int, list[ActorState]] = {}
         self._fog_mask: Image.Image | None = None  # per-row fog opacity, made on first use
@@ -260,7 +263,7 @@ class FrontCamera:
         if weather not in ("rainy", "snowy"):
             return
         cam = self.camera
-        rng = np.random.default_rng(int(round(t * 1000)) % (2 ** 32))
+        rng = np.random.default_rng((self.seed % (2 ** 32), int(round(t * 1000)) % (2 ** 32)))
         n = int(cam.width * cam.height / (900 if weather == "rainy" else 1400))
         xs = rng.uniform(0, cam.width, n)
         ys = rng.uniform(0, cam.height, n)

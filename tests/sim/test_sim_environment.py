@@ -95,3 +95,10 @@ def test_no_box_behind_the_camera_or_out_of_view() -> None:
     cam = FrontCamera(128, 128)
     assert cam.box_of(_snap(), _car("behind", -10.0, 0.0, "red")) is None
     assert cam.box_of(_snap(), _car("aside", 2.0, 40.0, "red")) is None
+
+
+def test_precipitation_differs_between_seeds() -> None:
+    env = Environment(weather="rainy")
+    a = FrontCamera(96, 96, environment=env, seed=1).render(Road(), _snap(t=2.0))
+    b = FrontCamera(96, 96, environment=env, seed=2).render(Road(), _snap(t=2.0))
+    assert not np.array_equal(a, b)

@@ -64,7 +64,22 @@ def test_half_the_prompts_are_wrong_and_written_by_the_prompt_writer(built: Path
         assert s.aeb_prompt.endswith(DECISION_WORDS[s.meta.prompt_action])
         if s.meta.prompt_action is s.rule_action:
             continue  # the rule AEB's own prompt (right or wrong)
-        assert s in wrong or s.rule_action is not s.label
+        # written on another action: it reads like the rule writer's own sentence for it
+        if s.meta.prompt_action is Action.NORMAL:
+            assert s.aeb_prompt.startswith("Initial decision: No collision is expected")
+        else:
+            when = float(re.search(r"in (\d+\.\d) seconds", s.aeb_prompt).group(1))
+            band = (0.4, 2.0) if s.meta.prompt_action is Action.EMERGENCY_BRAKING else (2.0, 3.0)
+            assert band[0] <= when <= band[1], s.aeb_prompt
+
+
+def test_each_split_and_label_has_half_its_prompts_wrong(built: Path) -> None:
+    for name in ("train.json", "test.json"):
+        samples = load_samples(built / name)
+        for label in Action:
+            group = [s for s in samples if s.label is label]
+            wrong = sum(s.meta.prompt_action is not label for s in group)
+            assert wrong == round(0.5 * len(group)), (name, label)
 
 
 def test_the_conversation_has_the_papers_form(built: Path) -> None:

@@ -30,6 +30,7 @@ import numpy as np
 
 import proto
 from services.rule_aeb.prompt import aeb_prompt
+from sim.runner import RunnerConfig
 
 from . import qa
 from .describe import describe
@@ -81,11 +82,19 @@ class Candidate:
     objects: list[qa.CriticalObject]
     answer_object: qa.CriticalObject | None
     hidden: bool
-    phantom: bool
+    phantom: str | None  # the advert perception took for a person ("face", "poster")
     attributes: qa.SceneAttributes
     frames: list[str]  # relative to the output folder
     test: bool
     extra: dict = field(default_factory=dict)
+
+
+DECISION_HZ = RunnerConfig().decision_hz  # [Hz] the episodes' decision rate
+
+
+def spacing_ticks(cfg: BuildConfig) -> int:
+    """Decision ticks between a window's frames."""
+    return max(1, int(round(cfg.frame_spacing_s * DECISION_HZ)))
 
 
 # --- worker side ------------------------------------------------------------------------
@@ -100,7 +109,7 @@ def run_episode(args: tuple[BuildConfig, int, frozenset[proto.Action]]
     setup = build_setup(spec)
     episode = Episode(spec.scenario, setup, spec.policy)
     hz = episode.config.decision_hz
-    spacing = max(1, int(round(cfg.frame_spacing_s * hz)))
+    spacing = spacing_ticks(cfg)
     first = spacing * (cfg.frames - 1)
     rng = np.random.default_rng((cfg.seed, index, 3))
     phase = int(rng.integers(0, cfg.stride_ticks))
@@ -111,12 +120,13 @@ def run_episode(args: tuple[BuildConfig, int, frozenset[proto.Action]]
     late = setup.time_limit - WARNING_S - 0.5
     while not episode.over:
         k = episode.k
-        if k >= first and (k - phase) % cfg.stride_ticks == 0:
+        candidate = k >= first and (k - phase) % cfg.stride_ticks == 0
+        if candidate:
             if spec.policy == "rule" or k / hz >= late:
                 saved[k] = copy.deepcopy(episode)
             else:
                 saved[k] = None
-        ticks.append(episode.tick())
+        ticks.append(episode.tick(record=candidate))
     horizon_ticks = int(math.ceil(WARNING_S * hz))
     hit = episode.world.collision
     labelled: dict[proto.Action, list[tuple[int, float | None, str | None]]] = {
@@ -133,7 +143,8 @@ def run_episode(args: tuple[BuildConfig, int, frozenset[proto.Action]]
         labelled[label_for(contact)].append((k, contact, contact_id))
     test = bool(np.random.default_rng((cfg.seed, index, 2)).random() < cfg.test_share)
     from sim.render import FrontCamera
-    camera = FrontCamera(cfg.frame_size, cfg.frame_size, environment=spec.environment)
+    camera = FrontCamera(cfg.frame_size, cfg.frame_size, environment=spec.environment,
+                         seed=spec.scenario.rng_seed)
     out: list[Candidate] = []
     for action in CLASSES:
         options = [] if action in full else labelled[action]
@@ -152,20 +163,20 @@ def _candidate(cfg: BuildConfig, spec: EpisodeSpec, setup, camera, ticks: list[T
                contact_id: str | None, test: bool) -> Candidate:
     tick = ticks[k]
     described = describe(tick.snap, camera, contact_id)
-    answer_obj, hidden, phantom = None, False, False
+    answer_obj, hidden, phantom = None, False, None
     if label is not proto.Action.NORMAL and contact_id is not None:
         if contact_id in described.ids:
             answer_obj = described.by_id[contact_id]
-        elif described.objects:
-            answer_obj, hidden = described.objects[0], True
-        else:
+        elif described.hidden_by is not None:
+            answer_obj, hidden = described.by_id[described.hidden_by], True
+        else:  # out of the camera's view: named without a box
             answer_obj = described.by_id.get(contact_id)
     elif label is proto.Action.NORMAL:
-        carriers = [o for o, i in zip(described.objects, described.ids, strict=True)
-                    if o.note and "printed" in o.note]
+        adverts = {a.id: a.advert for a in tick.snap.actors if a.advert}
+        carriers = [i for i in described.ids if i in adverts]
         fake = any(d.false_positive for d in tick.seen)
         if carriers and fake:
-            answer_obj, phantom = carriers[0], True
+            answer_obj, phantom = described.by_id[carriers[0]], adverts[carriers[0]]
         elif described.objects:
             answer_obj = described.objects[0]
     frames = []
@@ -241,40 +252,48 @@ def _wrong_action(right: proto.Action, rng: random.Random) -> proto.Action:
 
 
 def _prompt_for(action: proto.Action, cand: Candidate, rng: random.Random) -> str:
-    """The prompt writer's sentence for `action` on this moment's perceived scene: the rule's
-    own reason when it names one; for a brake or warning it did not decide, the nearest
-    perceived agent ahead as the claimed hazard, at a time of the action's band."""
+    """The prompt writer's sentence for `action` on this moment's perceived scene, as the
+    rule AEB could have written it: for normal, nothing expected; for a brake or a warning,
+    the rule's critical agent (or else the nearest perceived agent ahead) at a time inside
+    the action's band (emergency within 2.0 s, warning within 2.0-3.0 s)."""
     rule, scene = cand.rule, cand.scene
     if action is proto.Action(rule.action):
         return rule.aeb_prompt
+    if action is proto.Action.NORMAL:
+        return aeb_prompt(action, proto.Reason(rule="none"), scene.ego, None, RULE_HORIZON)
     agents = {a.id: a for a in scene.agents}
     agent = agents.get(rule.critical_agent_id) if rule.critical_agent_id else None
-    reason = rule.reason
-    if action is not proto.Action.NORMAL and reason.rule in ("none", "drivable_area"):
+    if agent is None:
         ahead = sorted((a for a in scene.agents if a.x > 0),
                        key=lambda a: math.hypot(a.x, a.y))
         agent = ahead[0] if ahead else None
-        when = (rng.uniform(0.4, EMERGENCY_S) if action is proto.Action.EMERGENCY_BRAKING
-                else rng.uniform(EMERGENCY_S + 0.1, WARNING_S))
-        reason = proto.Reason(rule="ttc", agent_id=agent.id if agent else None,
-                              step_time=round(max(0.0, when - 0.5), 1),
-                              infraction_time=round(when, 2), ttc=0.5)
+    when = (rng.uniform(0.4, EMERGENCY_S) if action is proto.Action.EMERGENCY_BRAKING
+            else rng.uniform(EMERGENCY_S + 0.05, WARNING_S))
+    reason = proto.Reason(rule="ttc", agent_id=agent.id if agent else None,
+                          step_time=round(max(0.0, when - 0.5), 1),
+                          infraction_time=round(when, 2), ttc=0.5)
     return aeb_prompt(action, reason, scene.ego, agent, RULE_HORIZON)
 
 
 def _prompts(cands: list[Candidate], seed: int) -> list[tuple[proto.Action, str]]:
-    """(prompt action, AEB-Prompt) per candidate, exactly WRONG_SHARE of them wrong."""
-    rng = random.Random(f"{seed}-prompts")
+    """(prompt action, AEB-Prompt) per candidate: within each (split, label) group exactly
+    WRONG_SHARE of the prompts are wrong (rounded), so neither split nor label tells from the
+    prompt alone whether to trust it."""
     actions = [proto.Action(c.rule.action) for c in cands]
-    wrong = [i for i, c in enumerate(cands) if actions[i] is not c.label]
-    right = [i for i, c in enumerate(cands) if actions[i] is c.label]
-    target = round(WRONG_SHARE * len(cands))
-    if len(wrong) < target:
-        for i in rng.sample(right, target - len(wrong)):
-            actions[i] = _wrong_action(cands[i].label, rng)
-    else:
-        for i in rng.sample(wrong, len(wrong) - target):
-            actions[i] = cands[i].label
+    groups: dict[tuple[bool, proto.Action], list[int]] = {}
+    for i, c in enumerate(cands):
+        groups.setdefault((c.test, c.label), []).append(i)
+    for (test, label), members in sorted(groups.items(), key=lambda g: (g[0][0], g[0][1].value)):
+        rng = random.Random(f"{seed}-prompts-{test}-{label.value}")
+        wrong = [i for i in members if actions[i] is not label]
+        right = [i for i in members if actions[i] is label]
+        target = round(WRONG_SHARE * len(members))
+        if len(wrong) < target:
+            for i in rng.sample(right, target - len(wrong)):
+                actions[i] = _wrong_action(label, rng)
+        else:
+            for i in rng.sample(wrong, len(wrong) - target):
+                actions[i] = label
     return [(a, _prompt_for(a, c, random.Random(f"{seed}-{c.episode}-{c.k}-p")))
             for a, c in zip(actions, cands, strict=True)]
 
@@ -293,6 +312,7 @@ def _sample(cand: Candidate, prompt_action: proto.Action, prompt: str, seed: int
                       scene=a.scene, road=a.road, t=cand.t, contact_time=cand.contact_time,
                       prompt_action=prompt_action, prompt_wrong=prompt_action is not cand.label,
                       aeb_prompt=prompt, policy=cand.policy, phantom=cand.phantom,
+                      hidden=cand.hidden,
                       **cand.extra)
     return Sample(id=sample_id(seed, cand.episode, cand.k), video=cand.frames,
                   conversations=turns, action=(cand.steer, brake_target(cand.label)),
@@ -344,7 +364,8 @@ def _manifest(cfg: BuildConfig, samples, train, test, episodes: int, seconds: fl
     return {
         "generator": GENERATOR_VERSION, "seed": cfg.seed, "samples": len(samples),
         "frames_per_window": cfg.frames, "frame_size": cfg.frame_size,
-        "frame_spacing_s": cfg.frame_spacing_s, "episodes_run": episodes,
+        "frame_spacing_s": spacing_ticks(cfg) / DECISION_HZ, "episodes_run": episodes,
+        "test_share": cfg.test_share,
         "labels": {"emergency_braking": f"contact within {EMERGENCY_S} s",
                    "early_warning": f"contact within {WARNING_S} s",
                    "normal": f"no contact within {WARNING_S} s",
@@ -392,7 +413,8 @@ def datasheet(manifest: dict) -> str:
         f"{manifest['labels']['emergency_braking']}, early warning = "
         f"{manifest['labels']['early_warning']}, else normal. Not from the rule AEB: it "
         f"agrees with the label on {manifest['rule_agrees_with_label']:.1%} of the samples.",
-        "", "**Split.** 9:1 by episode: no episode has windows on both sides.", "",
+        "", f"**Split.** By episode, {manifest['test_share']:.0%} of the episodes to test: no "
+        "episode has windows on both sides.", "",
         "**Limits.** A flat-shaded simulator world: straight four-lane roads with or without "
         "one intersection, box-shaped road users, scripted behaviours. A model trained on it "
         "knows this world, nothing else.", ""]

@@ -11,6 +11,8 @@ import os
 import sys
 from pathlib import Path
 
+MAX_WINDOW_S = 4.0  # [s] oldest to newest frame; the suites' hazards come about 5 s in
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="output folder")
@@ -41,6 +43,11 @@ def run(args: argparse.Namespace) -> int:
         problems.append("--workers must be at least 1")
     if args.frame_spacing <= 0:
         problems.append("--frame-spacing must be positive")
+    elif (args.frames - 1) * args.frame_spacing > MAX_WINDOW_S:
+        problems.append(f"--frames x --frame-spacing spans more than {MAX_WINDOW_S} s: the "
+                        "first full window would come after most hazards")
+    if args.seed < 0:
+        problems.append("--seed must be >= 0")
     if args.out.exists() and not args.out.is_dir():
         problems.append(f"--out {args.out} exists and is not a folder")
     if problems:

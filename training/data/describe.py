@@ -14,9 +14,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import shapely
+
 from services.rule_aeb.prompt import relative_position
 from sim.render import FrontCamera
-from sim.stack import Perception
+from sim.stack import Perception, PerceptionConfig
 from sim.world import ActorState, EgoState, Snapshot
 
 from .qa import CriticalObject
@@ -24,8 +26,11 @@ from .qa import CriticalObject
 __all__ = ["HALF_FOV_DEG", "RANGE_M", "Described", "describe"]
 
 RANGE_M = 35.0
+CONTACT_RANGE_M = 80.0  # [m] the actor the future touches is listed whenever the camera sees it
 HALF_FOV_DEG = 45.0
 MAX_OBJECTS = 3
+# line of sight as the perception layer tests it, out to the contact range
+_SIGHT = Perception(PerceptionConfig(range_m=CONTACT_RANGE_M, side_range_m=CONTACT_RANGE_M))
 _NOUNS = {"adult": "pedestrian", "child": "child", "bicycle": "cyclist"}
 _ADVERT_NOTES = {"face": "a face is printed on its side",
                  "poster": "a poster of a person is printed on its side"}
@@ -38,6 +43,7 @@ class Described:
     objects: list[CriticalObject]
     ids: list[str]  # actor id of each listed object
     by_id: dict[str, CriticalObject]
+    hidden_by: str | None = None  # the actor hiding the contact actor from the camera
 
 
 def _frame(ego: EgoState, a: ActorState) -> tuple[float, float]:
@@ -83,22 +89,49 @@ def describe_actor(snap: Snapshot, a: ActorState, camera: FrontCamera) -> Critic
                           box=camera.box_of(snap, a), note=note)
 
 
+def _occluder(snap: Snapshot, target: ActorState) -> str | None:
+    """The nearest actor that blocks the line of sight from the ego's front to `target`."""
+    ego = snap.ego
+    sight = shapely.LineString([ego.front, (target.x, target.y)])
+    best: tuple[float, str] | None = None
+    for a in snap.actors:
+        if a.id == target.id or not a.occludes:
+            continue
+        if shapely.Polygon(a.corners()).intersects(sight):
+            d = math.hypot(a.x - ego.x, a.y - ego.y)
+            if best is None or d < best[0]:
+                best = (d, a.id)
+    return best[1] if best else None
+
+
 def describe(snap: Snapshot, camera: FrontCamera, contact_id: str | None = None
              ) -> Described:
-    """The critical objects of a moment (at most MAX_OBJECTS, most critical first)."""
+    """The critical objects of a moment (at most MAX_OBJECTS, most critical first).
+
+    The actor the counterfactual future touches comes first when the camera sees it (up to
+    CONTACT_RANGE_M); when it is in view but hidden, the actor hiding it comes first and is
+    named in `hidden_by`."""
     ego = snap.ego
     actors = list(snap.actors)
-    visible = Perception().visible_mask(snap, actors) if actors else []
-    scored: list[tuple[tuple, ActorState]] = []
+    visible = _SIGHT.visible_mask(snap, actors) if actors else []
+    in_view: dict[str, bool] = {}
+    hidden_by = None
     for a, vis in zip(actors, visible, strict=True):
         ahead, left = _frame(ego, a)
         dist = math.hypot(ahead, left)
         bearing = math.degrees(math.atan2(left, ahead))
-        if not vis or dist > RANGE_M or abs(bearing) > HALF_FOV_DEG or ahead < 0.0:
+        limit = CONTACT_RANGE_M if a.id == contact_id else RANGE_M
+        in_cone = ahead > 0.0 and dist <= limit and abs(bearing) <= HALF_FOV_DEG
+        if a.id == contact_id and in_cone and not vis:
+            hidden_by = _occluder(snap, a)
+        in_view[a.id] = bool(vis) and in_cone and camera.box_of(snap, a) is not None
+    scored: list[tuple[tuple, ActorState]] = []
+    for a in actors:
+        if not in_view[a.id] and not (a.id == hidden_by and camera.box_of(snap, a)):
             continue
-        if camera.box_of(snap, a) is None:
-            continue
-        key = (a.id != contact_id, a.advert is None, abs(left) > 2.5, dist)
+        ahead, left = _frame(ego, a)
+        key = (a.id != contact_id, a.id != hidden_by, a.advert is None, abs(left) > 2.5,
+               math.hypot(ahead, left))
         scored.append((key, a))
     scored.sort(key=lambda item: item[0])
     chosen = [a for _, a in scored[:MAX_OBJECTS]]
@@ -107,4 +140,5 @@ def describe(snap: Snapshot, camera: FrontCamera, contact_id: str | None = None
         hit = next((a for a in actors if a.id == contact_id), None)
         if hit is not None:
             by_id[contact_id] = describe_actor(snap, hit, camera)
-    return Described([by_id[a.id] for a in chosen], [a.id for a in chosen], by_id)
+    return Described([by_id[a.id] for a in chosen], [a.id for a in chosen], by_id,
+                     hidden_by if hidden_by in by_id else None)

@@ -210,24 +210,29 @@ _NORMAL_WITH_OBJECT = (
     "The {obj} does not threaten the ego vehicle's path; keep driving.",
     "The {obj} is no risk to the ego car; no braking is needed.",
 )
-_PHANTOM = (
-    "The pedestrian-like shape is a face printed on the {obj}, not a person; no braking is "
-    "needed.",
-    "The figure on the {obj} is only a printed picture, so keep driving without braking.",
-)
+_PHANTOM = {
+    "face": ("The pedestrian-like shape is a face printed on the {obj}, not a person; no "
+             "braking is needed.",
+             "The face on the {obj} is only a printed picture, so keep driving without "
+             "braking."),
+    "poster": ("The person on the {obj} is a printed poster, not a pedestrian; no braking is "
+               "needed.",
+               "The figure on the {obj} is only an advertisement, so keep driving without "
+               "braking."),
+}
 
 
 def decision_answer(label: Action, rng: random.Random, *, obj: CriticalObject | None = None,
-                    contact_time: float | None = None, phantom: bool = False,
+                    contact_time: float | None = None, phantom: str | None = None,
                     hidden: bool = False) -> str:
     """'Emergency braking. <why> <AEB>': the meta-action word first, `<AEB>` last.
 
     `obj`: the object the reason names; `hidden`: the hazard itself is out of sight and
     `obj` is what hides it; `phantom`: `obj` carries the picture perception mistook for a
-    person."""
+    person, "face" or "poster"."""
     if label is Action.NORMAL:
-        if phantom and obj is not None:
-            why = rng.choice(_PHANTOM).format(obj=obj.name)
+        if phantom in _PHANTOM and obj is not None:
+            why = rng.choice(_PHANTOM[phantom]).format(obj=obj.name)
         elif obj is not None:
             why = rng.choice(_NORMAL_WITH_OBJECT).format(obj=obj.name)
         else:

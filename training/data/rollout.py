@@ -4,8 +4,9 @@ World at `world_hz`, the AD stack at `decision_hz` (perception of the world `lat
 then the planner), as in `sim.runner`. The `policy` says who brakes: `none`, the AD stack
 alone (it drives into its blind spots), or `rule`, the rule AEB acting on its own decisions
 (the ego then brakes, so the data also shows what a braking ego sees). Every tick keeps what
-the data needs: the true snapshot, the perceived scene and the rule AEB's decision on it. An episode ends at a collision, at the route's end, at the time
-limit, or once the ego has stood still for STOP_END_S.
+the data needs: the true snapshot, the perceived scene and the rule AEB's decision on it.
+An episode ends at a collision, at the route's end, at the time limit, or once the ego has
+stood still for STOP_END_S.
 
 `contact_ahead` forks the episode (a deep copy, random generator included, so the episode
 itself is untouched) and runs the fork on with the AD stack alone: its first collision is the
@@ -84,8 +85,9 @@ class Episode:
     def collided(self) -> bool:
         return self.world.collision is not None
 
-    def tick(self) -> Tick:
-        """Perceive, plan, decide and act for one decision period."""
+    def tick(self, record: bool = True) -> Tick:
+        """Perceive, plan, decide and act for one decision period. `record=False` skips the
+        rule AEB where the policy does not need it (the tick's `scene` and `rule` are None)."""
         assert not self.over, "the episode is over"
         world, cfg = self.world, self.config
         snap = world.snapshot()
@@ -95,7 +97,7 @@ class Episode:
         plan = self.planner.plan(snap.ego, seen, light_state,
                                  self.light.stop_line_x if self.light else None)
         scene = rule = None
-        if self.bounded or self.policy == "rule":
+        if (self.bounded and record) or self.policy == "rule":
             scene = to_scene(snap.ego, seen, plan)
             rule = assess(scene, self.rule_config)
         acted = (proto.Action(rule.action) if self.policy == "rule" and rule is not None
