@@ -23,6 +23,7 @@ COMMANDS: tuple[tuple[tuple[str, ...], str, str], ...] = (
     (("data", "build"), "training.data.cli", "build training data from the simulator"),
     (("data", "convert"), "training.convert.cli", "convert Bench2Drive or MM-AU to samples"),
     (("eval",), "training.eval.cli", "score a model or predictions open-loop (paper metrics)"),
+    (("train",), "training.train.cli", "fine-tune the MLLM on built or converted data"),
 )
 
 

@@ -1,0 +1,104 @@
+"""`--preset`: a fresh LLaVA-OneVision built from configs, small enough for a 2-core CPU.
+
+A preset is an architecture plus its own from-scratch recipe (the `TrainConfig` defaults it
+replaces). `build_preset` trains the byte-level BPE of `services.mllm_aeb.tiny` (same
+trainer, same special tokens, vocab 1024) on that module's driving corpus plus the training
+data's own text, so the data's phrasings, numbers and AEB-Prompts tokenize compactly; then it
+initialises SigLIP + projector + Qwen2 under the run's seed. Deterministic for a seed and a
+train.json. The choice of sizes is argued in docs/train.md.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from .config import TrainInputError
+
+__all__ = ["PRESETS", "Preset", "build_preset", "preset_texts"]
+
+
+class Preset(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    image_size: int = Field(description="[px] square frame side the vision tower takes")
+    patch_size: int = Field(description="[px] SigLIP patch side")
+    vision_hidden: int
+    vision_intermediate: int
+    vision_layers: int
+    vision_heads: int
+    text_hidden: int
+    text_intermediate: int
+    text_layers: int
+    text_heads: int
+    text_kv_heads: int
+    head: str = Field("mlp", description="BrakeHead kind")
+    recipe: dict = Field(default_factory=dict, description="TrainConfig fields it sets")
+
+
+PRESETS: dict[str, Preset] = {
+    # 5.5M parameters; 192 px / patch 16 -> 12x12 patches -> 36 video tokens a frame
+    "tiny": Preset(
+        image_size=192, patch_size=16,
+        vision_hidden=128, vision_intermediate=512, vision_layers=4, vision_heads=4,
+        text_hidden=256, text_intermediate=1024, text_layers=4, text_heads=4, text_kv_heads=2,
+        recipe={"lr": 1e-3, "vision_lr": 1e-3, "weight_decay": 0.0, "warmup_ratio": 0.03,
+                "lr_schedule": "cosine", "epochs": 5, "batch_size": 8, "grad_accum": 1,
+                "max_grad_norm": 1.0, "save_steps": 500}),
+}
+
+
+def preset_texts(samples: Sequence) -> list[str]:
+    """Every turn of every sample, special-token strings removed (the BPE must not learn
+    merges of `<AEB>`, which is one added token), and the ChatML role words."""
+    from services.mllm_aeb.prompts import sanitize
+
+    lines = ["system", "user", "assistant"]
+    for sample in samples:
+        lines += [sanitize(turn.value) for turn in sample.conversations]
+    return lines
+
+
+def build_preset(name: str, texts: Iterable[str], *, seed: int, image_size: int | None = None,
+                 patch_size: int | None = None):
+    """A `DualAEBModel` of preset `name` (fp32, CPU, random weights, trained tokenizer)."""
+    import torch
+    from transformers import LlavaOnevisionConfig, LlavaOnevisionForConditionalGeneration
+
+    from services.mllm_aeb.frames import Preprocessing
+    from services.mllm_aeb.model import BrakeHead, DualAEBModel
+    from services.mllm_aeb.prompts import IM_END, PAD_TOKEN
+    from services.mllm_aeb.tiny import _train_tokenizer, driving_corpus
+
+    spec = PRESETS[name]
+    side = image_size or spec.image_size
+    patch = patch_size or spec.patch_size
+    if side % patch:
+        raise TrainInputError(f"--preset-image-size {side} is not a multiple of the patch "
+                              f"size {patch} (--preset-patch-size)")
+    tokenizer = _train_tokenizer(driving_corpus() + list(texts))
+    ids = {t: tokenizer.token_to_id(t) for t in ("<image>", "<video>", PAD_TOKEN, IM_END)}
+    text_config = {
+        "model_type": "qwen2", "hidden_size": spec.text_hidden,
+        "intermediate_size": spec.text_intermediate, "num_hidden_layers": spec.text_layers,
+        "num_attention_heads": spec.text_heads, "num_key_value_heads": spec.text_kv_heads,
+        "vocab_size": tokenizer.get_vocab_size(), "max_position_embeddings": 4096,
+        "tie_word_embeddings": False, "bos_token_id": ids[PAD_TOKEN],
+        "eos_token_id": ids[IM_END], "pad_token_id": ids[PAD_TOKEN]}
+    vision_config = {
+        "model_type": "siglip_vision_model", "hidden_size": spec.vision_hidden,
+        "intermediate_size": spec.vision_intermediate,
+        "num_hidden_layers": spec.vision_layers, "num_attention_heads": spec.vision_heads,
+        "image_size": side, "patch_size": patch, "vision_use_head": False}
+    config = LlavaOnevisionConfig(
+        text_config=text_config, vision_config=vision_config,
+        image_token_index=ids["<image>"], video_token_index=ids["<video>"],
+        vision_feature_select_strategy="full", vision_feature_layer=-1,
+        image_grid_pinpoints=[[side, side]], tie_word_embeddings=False)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        llava = LlavaOnevisionForConditionalGeneration(config)
+        head = BrakeHead(spec.text_hidden, spec.head)  # type: ignore[arg-type]
+    return DualAEBModel(llava, head, tokenizer, Preprocessing(height=side, width=side),
+                        f"dual-aeb-{name}")
