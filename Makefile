@@ -1,4 +1,4 @@
-# Dual-AEB: `make setup` (idempotent), `make run`, `make test`, `make bench`.
+# Dual-AEB: `make setup` (idempotent), `make run`, `make test`, `make bench`, `make model`.
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 TORCH  ?= torch==2.13.0
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup run test bench lint schemas
+.PHONY: setup run test bench lint schemas model
 
 setup: $(STAMP)
 
@@ -29,6 +29,10 @@ run: setup
 test: setup
 	$(BIN)/python -m proto.export --check
 	$(BIN)/python -m pytest -q
+
+# rebuild the shipped default model (services/mllm_aeb/default_model): data, training, card
+model: setup
+	$(BIN)/dual-aeb build-default-model
 
 bench: setup
 	$(BIN)/python -m bench.rule_latency

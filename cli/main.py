@@ -18,6 +18,8 @@ COMMANDS: tuple[tuple[tuple[str, ...], str, str], ...] = (
     (("serve", "mllm"), "services.mllm_aeb.cli", "serve the MLLM-powered AEB"),
     (("serve", "gateway"), "gateway.cli", "serve the gateway"),
     (("build-tiny-model",), "services.mllm_aeb.build_cli", "write the embedded tiny model"),
+    (("build-default-model",), "training.default_model",
+     "rebuild the trained default model (data, training, export, card)"),
     (("up",), "cli.up", "start rule, MLLM and gateway together"),
     (("sim", "run"), "sim.cli", "run the closed-loop scenario suites"),
     (("data", "build"), "training.data.cli", "build training data from the simulator"),

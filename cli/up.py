@@ -52,7 +52,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rule-port", type=int, default=8101)
     parser.add_argument("--mllm-port", type=int, default=8102)
     parser.add_argument("--model", type=Path, default=None,
-                        help="MLLM model directory (default: the embedded tiny model)")
+                        help="MLLM model directory (default: the trained model shipped in the "
+                        "package, else the untrained tiny model)")
     parser.add_argument("--no-mllm", action="store_true",
                         help="start no MLLM service; the gateway runs the rule path only")
     parser.add_argument("--log-path", type=Path, default=Path("decisions.jsonl"),
@@ -83,9 +84,14 @@ def _children(args: argparse.Namespace) -> list[tuple[str, str, list[str]]]:
 
 
 def _untrained_floor(args: argparse.Namespace) -> list[str]:
-    """The gateway's floor flag when the embedded (untrained) model serves and the user set
-    none: its random verdicts must not cancel a rule emergency brake."""
+    """The gateway's floor flag when the untrained tiny model serves (a checkout without the
+    shipped trained model) and the user set none: its random verdicts must not cancel a rule
+    emergency brake. With the trained default model the gateway's own floor applies."""
+    from services.mllm_aeb.config import EMBEDDED_MODEL_DIR
+
     if args.no_mllm or args.model is not None or FLOOR_ENV in os.environ:
+        return []
+    if (EMBEDDED_MODEL_DIR / "dual_aeb.json").is_file():
         return []
     return ["--hard-brake-floor-s", str(UNTRAINED_MLLM_FLOOR_S)]
 

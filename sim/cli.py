@@ -46,7 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(default: the gateway's brake_threshold, 0.5)")
     parser.add_argument("--decision-log", default=None,
                         help="in-process: write the gateway's decision log (JSON lines) here")
-    parser.add_argument("--model", default=None, help="MLLM model dir (default: the tiny one)")
+    parser.add_argument("--model", default=None,
+                        help="MLLM model dir (default: the service's default model)")
     parser.add_argument("--out", required=True, help="output directory")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--full-sweep", action="store_true",

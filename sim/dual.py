@@ -44,22 +44,21 @@ Infer = Callable[[proto.InferRequest], proto.InferResponse]  # /v1/infer as a fu
 
 
 class InProcessMllm:
-    """The MLLM service's model runner without the web shell (the embedded tiny model by
-    default, built into the service's cache directory on first use); answers in the
-    request's mode."""
+    """The MLLM service's model runner without the web shell (by default the service's
+    default model: the trained one shipped in the package, else the tiny build); answers in
+    the request's mode."""
 
     def __init__(self, model_dir: str | None = None, max_new_tokens: int = 32) -> None:
         try:
-            from services.mllm_aeb.config import default_cache_dir
+            from services.mllm_aeb.config import default_model_dir
             from services.mllm_aeb.frames import decode_frames
             from services.mllm_aeb.jobs import Job
             from services.mllm_aeb.model import DualAEBModel
             from services.mllm_aeb.runner import ModelRunner
-            from services.mllm_aeb.tiny import ensure_tiny
         except ImportError as exc:  # pragma: no cover - depends on the installation
             raise RuntimeError(f"the in-process MLLM needs services.mllm_aeb and torch "
                                f"(pip install -e '.[mllm]'): {exc}") from exc
-        path = model_dir or str(ensure_tiny(default_cache_dir()))
+        path = model_dir or str(default_model_dir())
         self._model = DualAEBModel.from_pretrained(path)
         self._runner = ModelRunner(self._model, max_new_tokens=max_new_tokens)
         self._decode, self._job = decode_frames, Job

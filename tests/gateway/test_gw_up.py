@@ -112,6 +112,9 @@ def test_up_keeps_the_untrained_embedded_mllm_from_lowering_emergency_brakes(
         return dict((name, cmd) for name, _, cmd in up._children(parser.parse_args(argv)))[
             "gateway"]
 
+    from services.mllm_aeb import config
+
+    monkeypatch.setattr(config, "EMBEDDED_MODEL_DIR", Path("/nonexistent/default_model"))
     monkeypatch.delenv(up.FLOOR_ENV, raising=False)
     command = gateway_command()
     assert command[command.index("--hard-brake-floor-s") + 1] == str(up.UNTRAINED_MLLM_FLOOR_S)
@@ -119,3 +122,19 @@ def test_up_keeps_the_untrained_embedded_mllm_from_lowering_emergency_brakes(
     assert "--hard-brake-floor-s" not in gateway_command("--no-mllm")
     monkeypatch.setenv(up.FLOOR_ENV, "0.5")  # the user's choice wins
     assert "--hard-brake-floor-s" not in gateway_command()
+
+
+def test_up_leaves_the_floor_to_the_gateway_when_the_trained_model_ships(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    import argparse
+
+    from cli import up
+    from services.mllm_aeb import config
+
+    (tmp_path / "dual_aeb.json").write_text("{}")
+    monkeypatch.setattr(config, "EMBEDDED_MODEL_DIR", tmp_path)
+    monkeypatch.delenv(up.FLOOR_ENV, raising=False)
+    parser = argparse.ArgumentParser()
+    up.add_arguments(parser)
+    children = {name: cmd for name, _, cmd in up._children(parser.parse_args([]))}
+    assert "--hard-brake-floor-s" not in children["gateway"]

@@ -33,14 +33,19 @@ class Preset(BaseModel):
     text_layers: int
     text_heads: int
     text_kv_heads: int
+    crop: tuple[float, float, float, float] | None = Field(
+        None, description="(left, top, right, bottom) fractions of the frame kept before the "
+        "resize (the model's preprocessing)")
     head: str = Field("mlp", description="BrakeHead kind")
     recipe: dict = Field(default_factory=dict, description="TrainConfig fields it sets")
 
 
 PRESETS: dict[str, Preset] = {
-    # 5.5M parameters; 192 px / patch 16 -> 12x12 patches -> 36 video tokens a frame
+    # 5.5M parameters; 128 px / patch 16 -> 8x8 patches -> 16 video tokens a frame, from
+    # the road region of a 384 px frame (+-30 deg, 96 px above to 160 px below the horizon):
+    # 2.5:1 across, 2:1 down, so a stopped van's lit brake lights keep 2 px, a printed face 4
     "tiny": Preset(
-        image_size=192, patch_size=16,
+        image_size=128, patch_size=16, crop=(1 / 12, 1 / 4, 11 / 12, 11 / 12),
         vision_hidden=128, vision_intermediate=512, vision_layers=4, vision_heads=4,
         text_hidden=256, text_intermediate=1024, text_layers=4, text_heads=4, text_kv_heads=2,
         recipe={"lr": 1e-3, "vision_lr": 1e-3, "weight_decay": 0.0, "warmup_ratio": 0.03,
@@ -100,5 +105,5 @@ def build_preset(name: str, texts: Iterable[str], *, seed: int, image_size: int 
         torch.manual_seed(seed)
         llava = LlavaOnevisionForConditionalGeneration(config)
         head = BrakeHead(spec.text_hidden, spec.head)  # type: ignore[arg-type]
-    return DualAEBModel(llava, head, tokenizer, Preprocessing(height=side, width=side),
-                        f"dual-aeb-{name}")
+    prep = Preprocessing(height=side, width=side, crop=spec.crop)
+    return DualAEBModel(llava, head, tokenizer, prep, f"dual-aeb-{name}")
