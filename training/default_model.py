@@ -27,6 +27,7 @@ RECIPE: dict[str, object] = {"preset": "tiny", "mode": "full", "max_steps": 1000
                              "batch_size": 8, "seed": 0}
 DATA_SEED, DATA_SAMPLES = 0, 10_000
 EVAL_SEED, EVAL_SAMPLES = 1, 600
+EVAL_MODE = "full"  # the conversations the model was trained on
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -91,8 +92,8 @@ def run(args: argparse.Namespace) -> int:
                  str(args.workers))
         split = eval_data / "train.json" if args.eval_data is None else eval_data
         _cli("eval", "--model", str(args.out), "--data", str(split), "--out",
-             str(work / "eval"), "--limit", str(args.eval_limit), "--train",
-             str(data / "train.json"))
+             str(work / "eval"), "--limit", str(args.eval_limit), "--mode", EVAL_MODE,
+             "--train", str(data / "train.json"))
         report = json.loads((work / "eval" / "report.json").read_text())
     card = model_card(json.loads((data / "manifest.json").read_text()), run_dir, report)
     (args.out / "MODEL_CARD.md").write_text(card)
@@ -132,13 +133,18 @@ def model_card(manifest: dict, run_dir: Path, report: dict | None) -> str:
         "LM loss on the answers + BCE of the head, weight 1).", "",
         f"{len(log)} optimizer steps, {seconds / 60:.1f} min of training on the build machine; "
         f"last loss {last.get('loss', nan):.3f} (LM {last.get('lm_loss', nan):.3f}, brake "
-        f"{last.get('brake_loss', nan):.3f}). Weights stored in float16.", ""]
+        f"{last.get('brake_loss', nan):.3f}). The head's loss falls to about 0 within 100 "
+        "steps: at `<AEB>` the decision answer's own meta-action is in context (teacher "
+        "forced in training, generated in service), so the braking signal follows the answer "
+        "the model gives. Weights stored in float16.", ""]
     if report is not None:
         b = report["braking"]
+        mode = report.get("source", {}).get("mode", EVAL_MODE)
         lines += [
             "## Open-loop metrics", "",
-            f"`dual-aeb eval` on {report['n']} samples of a build with seed {EVAL_SEED} (episodes "
-            "the training never saw), threshold 0.5:", "",
+            f"`dual-aeb eval --mode {mode}` on {report['n']} samples of a "
+            f"build with seed {EVAL_SEED} (episodes the training never saw), threshold 0.5; "
+            "BLEU-4 / METEOR / ROUGE-L of the decision answer:", "",
             "| method | precision | recall | BLEU-4 | METEOR | ROUGE-L |",
             "|---|---|---|---|---|---|",
             f"| this model | {_fmt(b.get('precision'))} | {_fmt(b.get('recall'))} | "
