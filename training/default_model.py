@@ -27,7 +27,8 @@ RECIPE: dict[str, object] = {"preset": "tiny", "mode": "full", "max_steps": 1000
                              "batch_size": 8, "seed": 0}
 DATA_SEED, DATA_SAMPLES = 0, 10_000
 EVAL_SEED, EVAL_SAMPLES = 1, 600
-EVAL_MODE = "full"  # the conversations the model was trained on
+EVAL_MODE = "full"
+MODEL_NAME = "dual-aeb-default"  # what the service reports as `model`  # the conversations the model was trained on
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -62,6 +63,7 @@ def export_half(run_dir: Path, out: Path) -> Path:
 
     model = DualAEBModel.from_pretrained(run_dir, device="cpu", dtype="float32")
     model.llava.half()
+    model.name = MODEL_NAME
     if out.exists():
         shutil.rmtree(out)
     model.save_pretrained(out)

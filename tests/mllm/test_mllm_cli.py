@@ -1,6 +1,7 @@
 """The commands: `build-tiny-model` and `serve mllm` (a real process, default model)."""
 
 import hashlib
+import json
 import os
 import socket
 import subprocess
@@ -41,7 +42,7 @@ def test_build_tiny_model_command(tmp_path, tiny_dir):
     assert _digest(tmp_path / "m") == _digest(tiny_dir)
 
 
-def test_serve_mllm_without_model_builds_the_tiny_one_into_the_cache(tmp_path, tiny_dir):
+def test_serve_mllm_without_model_serves_the_shipped_default(tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -65,8 +66,10 @@ def test_serve_mllm_without_model_builds_the_tiny_one_into_the_cache(tmp_path, t
         r = httpx.post(f"{url}/v1/infer", timeout=30, json={
             "stream_id": "c", "frames": make_frames(2, 1), "mode": "full"})
         assert r.status_code == 200, r.text
-        assert r.json()["model"] == "tiny-dual-aeb"
-        assert _digest(cache) == _digest(tiny_dir)  # another process built the same bytes
+        from services.mllm_aeb.config import EMBEDDED_MODEL_DIR
+        shipped = json.loads((EMBEDDED_MODEL_DIR / "dual_aeb.json").read_text())["name"]
+        assert r.json()["model"] == shipped == "dual-aeb-default"
+        assert not cache.exists()  # the trained model ships: no tiny build
     finally:
         proc.terminate()
         proc.wait(timeout=30)

@@ -28,6 +28,7 @@ def test_export_half_keeps_a_loadable_model(tmp_path: Path) -> None:
     for name, p in ref.llava.named_parameters():
         assert torch.allclose(a[name], p, atol=2e-3, rtol=1e-2), name
     assert (out / "brake_head.safetensors").is_file()
+    assert model.name == default_model.MODEL_NAME
 
 
 def test_model_card_names_data_recipe_metrics_and_limits(tmp_path: Path) -> None:
