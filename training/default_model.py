@@ -27,8 +27,8 @@ RECIPE: dict[str, object] = {"preset": "tiny", "mode": "full", "max_steps": 1000
                              "batch_size": 8, "seed": 0}
 DATA_SEED, DATA_SAMPLES = 0, 10_000
 EVAL_SEED, EVAL_SAMPLES = 1, 600
-EVAL_MODE = "full"
-MODEL_NAME = "dual-aeb-default"  # what the service reports as `model`  # the conversations the model was trained on
+EVAL_MODE = "full"  # the conversations the model was trained on
+MODEL_NAME = "dual-aeb-default"  # what the service reports as `model`
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
