@@ -1,4 +1,4 @@
-"""The Dual-AEB wire contract as pydantic v2 models (see CONTRACT.md).
+"""The Dual-AEB wire contract as pydantic v2 models (this package is the contract).
 
 Every service parses its bodies with these models; `python -m proto.export` rewrites the
 JSON Schemas under `proto/schemas/`, and a test fails when they drift from the models.
