@@ -20,7 +20,8 @@ import numpy as np
 from PIL import Image
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-__all__ = ["FrameError", "Preprocessing", "decode_frame", "decode_frames", "encode_frame"]
+__all__ = ["FrameError", "Preprocessing", "decode_frame", "decode_frames", "encode_frame",
+           "load_rgb", "normalise"]
 
 ALLOWED_FORMATS = frozenset({"JPEG", "PNG"})
 
@@ -109,6 +110,12 @@ def decode_frame(index: int, data: str, prep: Preprocessing, *, max_pixels: int)
         raw = base64.b64decode(data, validate=True)
     except (binascii.Error, ValueError):
         raise FrameError(index, "not valid base64") from None
+    return normalise(load_rgb(index, raw, prep, max_pixels=max_pixels), prep)
+
+
+def load_rgb(index: int, raw: bytes, prep: Preprocessing, *, max_pixels: int) -> np.ndarray:
+    """JPEG/PNG bytes -> (H, W, 3) uint8, converted, cropped and resized as `prep` says (the
+    step a frame cache may keep). Raises `FrameError`."""
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error", Image.DecompressionBombWarning)
@@ -127,17 +134,24 @@ def decode_frame(index: int, data: str, prep: Preprocessing, *, max_pixels: int)
                 if prep.do_resize:
                     img = img.resize((prep.width, prep.height),
                                      resample=Image.Resampling(prep.resample))
-                pixels = np.asarray(img, dtype=np.float32)  # (H, W, 3)
+                pixels = np.asarray(img)  # (H, W, 3) uint8
     except FrameError:
         raise
     except (OSError, ValueError, SyntaxError, Image.DecompressionBombError,
             Image.DecompressionBombWarning) as exc:
         raise FrameError(index, f"not a decodable JPEG or PNG ({type(exc).__name__})") from None
-    if pixels.ndim != 3 or pixels.shape[2] != 3:
-        raise FrameError(index, f"expected an RGB image, got shape {pixels.shape}")
+    if pixels.ndim != 3 or pixels.shape[2] != 3 or pixels.dtype != np.uint8:
+        raise FrameError(index, f"expected an 8-bit RGB image, got shape {pixels.shape} "
+                         f"{pixels.dtype}")
     if pixels.shape[:2] != (prep.height, prep.width):
         raise FrameError(index, f"size {pixels.shape[1]}x{pixels.shape[0]} is not the model's "
                          f"{prep.width}x{prep.height} and do_resize is off")
+    return pixels
+
+
+def normalise(rgb: np.ndarray, prep: Preprocessing) -> np.ndarray:
+    """(H, W, 3) uint8 -> (3, H, W) float32: rescaled and normalised as `prep` says."""
+    pixels = rgb.astype(np.float32)
     if prep.do_rescale:
         pixels = pixels * np.float32(prep.rescale_factor)
     if prep.do_normalize:

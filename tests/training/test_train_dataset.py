@@ -145,3 +145,60 @@ def test_head_reads_the_state_the_service_reads(tiny, runner, tmp_path: Path, mo
                            batch["frames"])
     before = float(torch.sigmoid(tiny.head.logit(hidden[0, -2])))
     assert abs(before - result[0].brake_probability) > 1e-4
+
+
+def test_mixed_mode_draws_a_seeded_share_per_epoch(tiny, tmp_path: Path) -> None:
+    samples = make_samples(10, seed=3, frames=2)
+    data = write_split(tmp_path / "train.json", samples, size=20)
+
+    def dataset(seed: int) -> TrainDataset:
+        return TrainDataset(samples, data, tiny, mode="mixed", max_seq_len=4096, max_frames=16,
+                            max_frame_pixels=10**6, decision_share=0.3, seed=seed)
+
+    ds = dataset(0)
+    first = list(ds.forms)
+    assert first.count("decision") == 3 and first.count("full") == 7
+    for i in range(len(ds)):  # each item is the encoding of its drawn form
+        assert ds[i]["input_ids"] == encode_sample(tiny, samples[i], first[i]).input_ids
+    ds.set_epoch(1)
+    assert ds.forms != first and ds.forms.count("decision") == 3  # a new draw each epoch
+    ds.set_epoch(0)
+    assert ds.forms == first and dataset(0).forms == first  # seeded: reruns agree
+    assert dataset(1).forms != first
+
+
+def test_cached_frames_are_the_pixels_a_request_carries(tiny, tmp_path: Path) -> None:
+    """The cache keeps the decoder's uint8 step: items equal the service decoder's output,
+    with and without the cache, on the first and on a repeated read."""
+    import numpy as np
+
+    from training.eval.predict import sample_pixels
+
+    samples = make_samples(3, seed=5, frames=3)
+    data = write_split(tmp_path / "train.json", samples, size=20)
+    cached = TrainDataset(samples, data, tiny, mode="full", max_seq_len=4096, max_frames=16,
+                          max_frame_pixels=10**6)
+    plain = TrainDataset(samples, data, tiny, mode="full", max_seq_len=4096, max_frames=16,
+                         max_frame_pixels=10**6, cache_frames=False)
+    for i, sample in enumerate(samples):
+        want = sample_pixels(sample, data.parent, tiny.preprocessing, max_frames=16,
+                             max_pixels=10**6)
+        for _ in range(2):
+            assert np.array_equal(cached[i]["pixel_values"], want)
+        assert np.array_equal(plain[i]["pixel_values"], want)
+    assert cached.cache and plain.cache is None
+    assert all(v.dtype == np.uint8 for v in cached.cache.values())
+
+
+def test_an_undecodable_frame_names_sample_and_file(tiny, tmp_path: Path) -> None:
+    from training.train.config import TrainInputError
+
+    samples = make_samples(2, seed=6, frames=2)
+    data = write_split(tmp_path / "train.json", samples, size=20)
+    bad = data.parent / samples[1].video[1]
+    bad.write_bytes(b"not a png")
+    ds = TrainDataset(samples, data, tiny, mode="decision", max_seq_len=4096, max_frames=16,
+                      max_frame_pixels=10**6)
+    ds[0]
+    with pytest.raises(TrainInputError, match=rf"{samples[1].id}.*{bad.name}.*decodable"):
+        ds[1]

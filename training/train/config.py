@@ -48,9 +48,13 @@ class TrainConfig(BaseModel):
     resume: Path | None = Field(None, description="continue exactly from this "
                                 "OUT/checkpoint-<step> folder")
     overwrite: bool = Field(False, description="allow an --out that already holds a run")
-    mode: Literal["full", "decision"] = Field(
+    mode: Literal["full", "decision", "mixed"] = Field(
         "full", description="full: the three rounds in one sequence (video once at the start, "
-        "the paper's multi-round QA); decision: the decision round alone, video at its start")
+        "the paper's multi-round QA); decision: the decision round alone, video at its start "
+        "(what the gateway asks); mixed: each epoch a seeded draw of --decision-share of the "
+        "samples in decision form, the rest full")
+    decision_share: float = Field(0.5, ge=0, le=1, description="with --mode mixed: share of "
+                                  "each epoch's samples in decision form")
 
     # ---- optimisation ----------------------------------------------------------------------
     epochs: int = Field(5, ge=1, description="passes over train.json (paper: 5)")
@@ -100,6 +104,8 @@ class TrainConfig(BaseModel):
     padding_side: Literal["right", "left"] = Field(
         "right", description="where a micro-batch pads (positions follow each row's real "
         "tokens, so both give the same losses)")
+    cache_frames: bool = Field(True, description="keep decoded frames (cropped, resized "
+                               "uint8) in memory: windows share frames")
     max_seq_len: int = Field(4096, ge=16, description="[tokens] longest sequence allowed "
                              "(video placeholders included); longer samples are an error, "
                              "never truncated (the <AEB> target would go)")
@@ -144,8 +150,8 @@ class TrainConfig(BaseModel):
 
 # Knobs that shape the data order, the loss or the schedule: a resumed run must keep them.
 TRAJECTORY_FIELDS = ("data", "init", "preset", "preset_image_size", "preset_patch_size",
-                     "mode", "epochs", "max_steps", "batch_size", "grad_accum", "lr",
-                     "vision_lr", "weight_decay", "adam_beta1", "adam_beta2", "adam_eps",
+                     "mode", "decision_share", "epochs", "max_steps", "batch_size",
+                     "grad_accum", "lr", "vision_lr", "weight_decay", "adam_beta1", "adam_beta2", "adam_eps",
                      "warmup_ratio", "lr_schedule", "max_grad_norm", "brake_loss_weight", "seed",
                      "max_seq_len")
 

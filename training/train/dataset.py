@@ -14,14 +14,18 @@ Labels are -100 everywhere else (system, questions, AEB-Prompt, video placeholde
 ChatML scaffolding). `<AEB>` is a target because the service's decoding stops when the model
 emits it; the braking head reads the last-layer hidden state at the position where `<AEB>` is
 fed, the sequence's last token (`aeb_index`). `decision` mode keeps round 3 alone, the video
-at its start, as the service asks it.
+at its start, as the service asks it; `mixed` gives each epoch a seeded draw of
+`decision_share` of the samples in decision form, the rest in full form (the gateway asks
+decision, the paper's table needs the three rounds).
 
 The sample's own questions are used (the data has several phrasings): the first human turn
 without its leading `<image>` placeholder (the video always opens the first round, as in the
 service), the third human turn as written (the AEB-Prompt, a newline, the question). Text
 goes through `prompts.sanitize`, so stray special-token strings cannot add turns or
-placeholders. Frames are decoded by `training.eval.predict.sample_pixels`, the service's own
-decoder with the model's preprocessing: training sees the pixels a request would carry.
+placeholders. Frames go through the service's own decoder steps (`frames.load_rgb`, then
+`frames.normalise`) with the model's preprocessing: training sees the pixels a request would
+carry. Windows of one episode share frames, so the cropped, resized uint8 frames are kept
+in memory (`cache_frames`; about 50 kB each at 128 px) and only normalised again.
 """
 
 from __future__ import annotations
@@ -115,37 +119,74 @@ def encode_sample(model, sample: Sample, mode: str) -> Encoded:
 
 
 class TrainDataset(torch.utils.data.Dataset):
-    """Encoded samples; `__getitem__` decodes the frame window (service decoder)."""
+    """Encoded samples; `__getitem__` decodes the frame window (service decoder steps).
+
+    `set_epoch(e)` picks which samples a `mixed` epoch asks in decision form."""
 
     def __init__(self, samples: Sequence[Sample], data_path: Path, model, *, mode: str,
-                 max_seq_len: int, max_frames: int, max_frame_pixels: int) -> None:
+                 max_seq_len: int, max_frames: int, max_frame_pixels: int,
+                 decision_share: float = 0.5, seed: int = 0, cache_frames: bool = True) -> None:
         self.samples = list(samples)
-        self.base = Path(data_path).parent
+        self.data_path = Path(data_path)
+        self.base = self.data_path.parent
         self.preprocessing = model.preprocessing
-        self.max_frames = max_frames
         self.max_frame_pixels = max_frame_pixels
-        self.encoded = [encode_sample(model, s, mode) for s in self.samples]
-        for s, enc in zip(self.samples, self.encoded, strict=True):
-            if len(enc.input_ids) > max_seq_len:
-                raise TrainInputError(f"{data_path}: sample {s.id!r} is {len(enc.input_ids)} "
-                                      f"tokens, over --max-seq-len {max_seq_len}")
-            if enc.n_frames > max_frames:
-                raise TrainInputError(f"{data_path}: sample {s.id!r} has {enc.n_frames} "
+        self.mode, self.decision_share, self.seed = mode, decision_share, seed
+        self.cache: dict[str, np.ndarray] | None = {} if cache_frames else None
+        forms = ("full", "decision") if mode == "mixed" else (mode,)
+        self.encoded = {form: [encode_sample(model, s, form) for s in self.samples]
+                        for form in forms}
+        for form in forms:
+            for s, enc in zip(self.samples, self.encoded[form], strict=True):
+                if len(enc.input_ids) > max_seq_len:
+                    raise TrainInputError(f"{data_path}: sample {s.id!r} is "
+                                          f"{len(enc.input_ids)} tokens ({form} form), over "
+                                          f"--max-seq-len {max_seq_len}")
+        for s in self.samples:
+            if len(s.video) > max_frames:
+                raise TrainInputError(f"{data_path}: sample {s.id!r} has {len(s.video)} "
                                       f"frames, over the service's cap of {max_frames}")
             missing = [rel for rel in s.video if not (self.base / rel).is_file()]
             if missing:
                 raise TrainInputError(f"{data_path}: sample {s.id!r}: frame "
                                       f"{self.base / missing[0]} not found")
+        self.set_epoch(0)
+
+    def set_epoch(self, epoch: int) -> None:
+        n = len(self.samples)
+        if self.mode != "mixed":
+            self.forms = [self.mode] * n
+            return
+        chosen = np.random.default_rng((self.seed, epoch, 17)).permutation(n)
+        decision = set(chosen[:round(self.decision_share * n)].tolist())
+        self.forms = ["decision" if i in decision else "full" for i in range(n)]
 
     def __len__(self) -> int:
         return len(self.samples)
 
-    def __getitem__(self, index: int) -> dict:
-        from training.eval.predict import sample_pixels
+    def _frame(self, sample: Sample, index: int) -> np.ndarray:
+        from services.mllm_aeb.frames import FrameError, load_rgb, normalise
 
-        sample, enc = self.samples[index], self.encoded[index]
-        pixels = sample_pixels(sample, self.base, self.preprocessing,
-                               max_frames=self.max_frames, max_pixels=self.max_frame_pixels)
+        rel = sample.video[index]
+        rgb = self.cache.get(rel) if self.cache is not None else None
+        if rgb is None:
+            path = self.base / rel
+            try:
+                rgb = load_rgb(index, path.read_bytes(), self.preprocessing,
+                               max_pixels=self.max_frame_pixels)
+            except OSError as exc:
+                raise TrainInputError(f"sample {sample.id!r}: cannot read frame {path} "
+                                      f"({exc.strerror or exc})") from None
+            except FrameError as exc:
+                raise TrainInputError(f"sample {sample.id!r}: {path}: {exc.reason}") from None
+            if self.cache is not None:
+                self.cache[rel] = rgb
+        return normalise(rgb, self.preprocessing)
+
+    def __getitem__(self, index: int) -> dict:
+        sample = self.samples[index]
+        enc = self.encoded[self.forms[index]][index]
+        pixels = np.stack([self._frame(sample, i) for i in range(len(sample.video))])
         return {"input_ids": enc.input_ids, "labels": enc.labels, "aeb_index": enc.aeb_index,
                 "brake_target": float(sample.action[1]), "pixel_values": pixels}
 

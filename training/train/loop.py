@@ -261,7 +261,9 @@ def train(config: TrainConfig, *, model=None, command: str = "dual-aeb train") -
     caps = MLLMSettings()
     dataset = TrainDataset(train_samples, config.train_path, model, mode=config.mode,
                            max_seq_len=config.max_seq_len, max_frames=caps.max_frames,
-                           max_frame_pixels=caps.max_frame_pixels)
+                           max_frame_pixels=caps.max_frame_pixels,
+                           decision_share=config.decision_share, seed=config.seed,
+                           cache_frames=config.cache_frames)
     module = TrainModule(model)
     n_micro = len(_epoch_batches(dataset, config, dist, 0))
     steps_per_epoch = math.ceil(n_micro / config.grad_accum)
@@ -311,6 +313,7 @@ def train(config: TrainConfig, *, model=None, command: str = "dual-aeb train") -
     collate_fn = partial(collate, pad_id=model.ids.pad, padding_side=config.padding_side)
     while epoch < config.epochs and step < total_steps:
         batches = _epoch_batches(dataset, config, dist, epoch)
+        dataset.set_epoch(epoch)
         loader = torch.utils.data.DataLoader(  # own generator: leaves the global RNG alone
             dataset, batch_sampler=batches[position:], collate_fn=collate_fn,
             num_workers=config.num_workers,
