@@ -14,7 +14,7 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -c "import torch" 2>/dev/null || $(BIN)/pip install -q $(TORCH)
-	$(BIN)/pip install -q -e '.[mllm,sim,train,dev]' --config-settings editable_mode=compat
+	$(BIN)/pip install -q -e '.[mllm,sim,train,dev,bench]' --config-settings editable_mode=compat
 	@# WordNet 3.0 for METEOR (`dual-aeb eval`), best effort: without it METEOR is reported
 	@# unavailable, and setup goes on
 	@test -f /usr/share/wordnet/index.sense || ! command -v apt-get >/dev/null 2>&1 || \

@@ -26,6 +26,7 @@ COMMANDS: tuple[tuple[tuple[str, ...], str, str], ...] = (
     (("data", "convert"), "training.convert.cli", "convert Bench2Drive or MM-AU to samples"),
     (("eval",), "training.eval.cli", "score a model or predictions open-loop (paper metrics)"),
     (("train",), "training.train.cli", "fine-tune the MLLM on built or converted data"),
+    (("loadtest",), "bench.loadtest.cli", "open-loop load test of the gateway (many streams)"),
 )
 
 

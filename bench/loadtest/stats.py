@@ -1,0 +1,110 @@
+"""Latency and answer counts of one load run, per stream kind: pure.
+
+Latency is from each request's *intended* send time to its answer, recorded in an
+HdrHistogram (`Latency`), so a client that is late
+sending, or a server that stalls a whole stream, shows in the tail instead of hiding it
+(no coordinated omission). Answers are counted by whatever `source` and `fallback_reason`
+the gateway returns (no enum is assumed), requests that got no decision by their error.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+__all__ = ["LATE_SLACK_MS", "PERCENTILES", "KindStats", "Latency", "RunStats"]
+
+LATE_SLACK_MS = 10.0  # [ms] an answer later than budget + this is "late": the goal is none
+PERCENTILES = (("p50", 50.0), ("p90", 90.0), ("p99", 99.0), ("p99_9", 99.9))
+_LOWEST_US, _HIGHEST_US = 1, 3_600_000_000
+
+
+class Latency:
+    """An HdrHistogram of latencies (us, 3 significant digits, 1 us to 1 h) and their sum
+    (hdrh's own mean walks every bucket in Python: 0.2 s a call)."""
+
+    def __init__(self) -> None:
+        from hdrh.histogram import HdrHistogram
+
+        self.histogram = HdrHistogram(_LOWEST_US, _HIGHEST_US, 3)
+        self.total_s = 0.0
+
+    def record(self, seconds: float) -> None:
+        self.histogram.record_value(min(_HIGHEST_US, max(_LOWEST_US, round(seconds * 1e6))))
+        self.total_s += seconds
+
+    @property
+    def count(self) -> int:
+        return self.histogram.get_total_count()
+
+    def percentile_ms(self, q: float) -> float:
+        return self.histogram.get_value_at_percentile(q) / 1e3
+
+    @property
+    def max_ms(self) -> float:
+        return self.histogram.get_max_value() / 1e3
+
+    def summary(self) -> dict:
+        """count, p50, p90, p99, p99.9, max and mean in ms (None when empty)."""
+        count = self.count
+        out: dict = {"count": count}
+        for name, q in PERCENTILES:
+            out[name] = round(self.percentile_ms(q), 3) if count else None
+        out["max"] = round(self.max_ms, 3) if count else None
+        out["mean"] = round(self.total_s * 1e3 / count, 3) if count else None
+        return out
+
+
+@dataclass
+class KindStats:
+    """One stream kind's answers (or all streams': kind "all")."""
+
+    latency: Latency = field(default_factory=Latency)
+    send_lag: Latency = field(default_factory=Latency)
+    over_budget: int = 0
+    late: int = 0
+    sources: Counter = field(default_factory=Counter)
+    fallback_reasons: Counter = field(default_factory=Counter)
+    errors: Counter = field(default_factory=Counter)
+    models: Counter = field(default_factory=Counter)
+
+    def summary(self) -> dict:
+        return {"latency_ms": self.latency.summary(),
+                "send_lag_ms": self.send_lag.summary(),
+                "over_budget": self.over_budget, "late": self.late,
+                "sources": dict(self.sources.most_common()),
+                "fallback_reasons": dict(self.fallback_reasons.most_common()),
+                "errors": dict(self.errors.most_common()),
+                "mllm_models": dict(self.models.most_common())}
+
+
+class RunStats:
+    """Every request of one run, by stream kind and in all (`"all"`)."""
+
+    def __init__(self, budget_ms: float, kinds: tuple[str, ...]) -> None:
+        self.budget_ms = budget_ms
+        self.kinds = {kind: KindStats() for kind in (*kinds, "all")}
+
+    def answer(self, kind: str, latency_s: float, send_lag_s: float, source: str,
+               fallback_reason: str | None, model: str | None) -> None:
+        """A decision that came back, `latency_s` after its intended send time."""
+        over = latency_s * 1e3 > self.budget_ms
+        late = latency_s * 1e3 > self.budget_ms + LATE_SLACK_MS
+        for stats in (self.kinds[kind], self.kinds["all"]):
+            stats.latency.record(latency_s)
+            stats.send_lag.record(send_lag_s)
+            stats.over_budget += over
+            stats.late += late
+            stats.sources[source] += 1
+            stats.fallback_reasons[fallback_reason or "none"] += 1
+            if model is not None:
+                stats.models[model] += 1
+
+    def failure(self, kind: str, error: str) -> None:
+        """A request that got no decision: an HTTP status other than 200, a broken
+        connection, or no answer within the client's timeout."""
+        for stats in (self.kinds[kind], self.kinds["all"]):
+            stats.errors[error] += 1
+
+    def summary(self) -> dict:
+        return {kind: stats.summary() for kind, stats in self.kinds.items()}
