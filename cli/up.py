@@ -8,11 +8,16 @@ Each runs as a child process (`dual-aeb serve ...`); this waits until all three 
 /readyz, prints their URLs and a curl example, and on Ctrl-C or SIGTERM stops them
 (gateway first, rule service last), each with SIGTERM, then SIGKILL after a grace period.
 If a child dies, the others are stopped and the exit status is 1.
+
+The MLLM service runs `--mllm-nice` (10) steps below the others' CPU priority: on one
+machine's shared CPU its seconds of compute must not starve the rule service and the
+gateway, whose answers are due within milliseconds.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import signal
@@ -25,7 +30,7 @@ from pathlib import Path
 
 from services.rule_aeb.config import RuleConfig
 
-__all__ = ["CURL_BODY", "UNTRAINED_MLLM_FLOOR_S", "add_arguments", "run"]
+__all__ = ["CURL_BODY", "UNTRAINED_MLLM_FLOOR_S", "add_arguments", "niceness", "run", "spawn"]
 
 PLAN = [{"t": 0.5 * i, "x": 5.0 * i, "y": 0.0} for i in range(1, 7)]
 CURL_BODY = {"stream_id": "car-1", "timestamp": 0.0, "budget_ms": 50, "scene": {
@@ -63,6 +68,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "tiny model)")
     parser.add_argument("--grace-s", type=float, default=10.0,
                         help="[s] SIGTERM to SIGKILL on shutdown")
+    parser.add_argument("--mllm-nice", type=_niceness, default=10,
+                        help="niceness (0-19) added to the MLLM service's CPU priority, the "
+                        "rule service and the gateway keeping this process's: on a shared "
+                        "CPU the slow path must not starve the quick one")
+
+
+def _niceness(text: str) -> int:
+    value = int(text)
+    if not 0 <= value <= 19:
+        raise argparse.ArgumentTypeError(f"expected 0 to 19, got {value}")
+    return value
+
+
+def niceness(args: argparse.Namespace) -> dict[str, int]:
+    """Niceness added to each child's CPU priority (children not named: 0)."""
+    return {"mllm": args.mllm_nice}
 
 
 def _children(args: argparse.Namespace) -> list[tuple[str, str, list[str]]]:
@@ -96,12 +117,21 @@ def _untrained_floor(args: argparse.Namespace) -> list[str]:
     return ["--hard-brake-floor-s", str(UNTRAINED_MLLM_FLOOR_S)]
 
 
-def _child_setup() -> None:  # pragma: no cover - runs in the child between fork and exec
+def _child_setup(nice: int) -> None:  # pragma: no cover - in the child, fork to exec
     if sys.platform.startswith("linux"):
         import ctypes
 
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG: die with `up`, even after kill -9
+    if nice:
+        os.nice(nice)  # before exec: every thread the service starts inherits it
+
+
+def spawn(command: list[str], *, nice: int = 0) -> subprocess.Popen:
+    """Start one child: in its own session (a terminal's Ctrl-C reaches only `up`, which
+    stops each child once), dying with `up`, `nice` steps below `up`'s CPU priority."""
+    return subprocess.Popen(command, preexec_fn=functools.partial(_child_setup, nice),
+                            start_new_session=True, env={**os.environ})
 
 
 def _ready(url: str) -> bool:
@@ -136,10 +166,9 @@ def run(args: argparse.Namespace) -> int:
     status = 0
     urls: list[tuple[str, str, subprocess.Popen]] = []
     try:
+        nice = niceness(args)
         for name, url, command in _children(args):
-            # own session: a terminal's Ctrl-C reaches only `up`, which stops each child once
-            proc = subprocess.Popen(command, preexec_fn=_child_setup, start_new_session=True,
-                                    env={**os.environ})
+            proc = spawn(command, nice=nice.get(name, 0))
             procs.append((name, proc))
             urls.append((name, url, proc))
             if name == "rule":  # the gateway warms its connections to it at start-up

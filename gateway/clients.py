@@ -79,8 +79,14 @@ class RuleClient(Protocol):
 
 
 class MllmClient(Protocol):
+    """The MLLM's verdicts."""
+
     async def infer(self, request: InferRequest, *, timeout_s: float) -> InferResponse:
         """The MLLM's verdict on a window of frames."""
+        ...
+
+    async def warm_up(self) -> None:
+        """Open what the first call would otherwise pay for (connections); never raises."""
         ...
 
     async def aclose(self) -> None: ...
@@ -173,10 +179,19 @@ class HttpMllmClient:
     def __init__(self, base_url: str, *, max_connections: int = 8,
                  transport: httpx.AsyncBaseTransport | None = None) -> None:
         self._url = base_url.rstrip("/") + "/v1/infer"
+        self._ready_url = base_url.rstrip("/") + "/readyz"
         self._client = httpx.AsyncClient(
             limits=httpx.Limits(max_connections=max_connections,
                                 max_keepalive_connections=max_connections),
             transport=transport, headers={"content-type": "application/json"})
+
+    async def warm_up(self, timeout_s: float = 1.0) -> None:
+        """`GET /readyz` once: a pooled connection and httpx's first-use work (~0.1 s here)
+        are then not in the first call's latency, which the gateway measures."""
+        try:
+            await self._client.get(self._ready_url, timeout=timeout_s)
+        except httpx.HTTPError:
+            pass
 
     async def infer(self, request: InferRequest, *, timeout_s: float) -> InferResponse:
         try:

@@ -64,6 +64,14 @@ class GatewaySettings(BaseSettings):
     mllm_deadline_ms: float = Field(4000.0, gt=0, le=600_000,
                                     description="[ms] a background MLLM call's own deadline: "
                                     "the paper's decision-only latency on Jetson Orin is 3.87 s")
+    mllm_latency_window: int = Field(16, ge=1, le=1024,
+                                     description="MLLM calls (answered, or timed out) the "
+                                     "latency estimate looks back over: a few trigger "
+                                     "intervals of a handful of streams")
+    mllm_latency_quantile: float = Field(0.9, gt=0, le=1,
+                                         description="the latency estimate is this quantile of "
+                                         "that window: a request waits for a call only when "
+                                         "it can plausibly answer within its budget")
     mllm_fresh_s: float = _A["mllm_fresh_s"]
     window_frames: int = Field(5, ge=1, le=32,
                                description="frames per MLLM window: the paper's Bench2Drive "
@@ -88,7 +96,8 @@ class GatewaySettings(BaseSettings):
     breaker_reset_s: float = Field(5.0, gt=0, description="[s] an open breaker waits this long "
                                    "before letting one probe through (half-open)")
     mllm_max_inflight: int = Field(8, ge=1, description="MLLM calls in flight, all streams "
-                                   "together; more are refused, never queued")
+                                   "together; beyond that no call is sent (mllm_saturated), "
+                                   "none is queued")
     rule_max_connections: int = Field(32, ge=1, description="pooled connections to the rule "
                                       "service")
     max_streams: int = Field(64, ge=1, description="streams kept (least recently used "

@@ -11,7 +11,13 @@ from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
-__all__ = ["GatewayMetrics"]
+from proto import FallbackReason
+
+__all__ = ["WAIT_OUTCOMES", "GatewayMetrics"]
+
+WAIT_OUTCOMES = ("answered", "failed", "late", "skipped")
+# [s] from a fast GPU's tens of milliseconds to the paper's Jetson Orin (3.87 s)
+MLLM_BUCKETS = (0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 10.0)
 
 # [s] fine at the bottom: the rule path answers in about a millisecond
 LATENCY_BUCKETS = (0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03,
@@ -34,6 +40,17 @@ class GatewayMetrics:
                                   "MLLM calls by outcome (ok, timeout, error, unavailable) and "
                                   "calls not made (breaker_open, saturated)", ["outcome"],
                                   registry=r)
+        self.mllm_waits = Counter("dual_aeb_gateway_mllm_waits_total",
+                                  "requests with a running MLLM call to wait for, by what came "
+                                  "of it: answered, failed, late (waited to the deadline) or "
+                                  "skipped (it could not answer in time)", ["outcome"],
+                                  registry=r)
+        self.mllm_call_latency = Histogram("dual_aeb_gateway_mllm_call_seconds",
+                                           "time from sending an MLLM call to its answer "
+                                           "(answered calls)", buckets=MLLM_BUCKETS, registry=r)
+        self.mllm_latency_estimate = Gauge("dual_aeb_gateway_mllm_latency_estimate_seconds",
+                                           "the latency the gateway expects of an MLLM call "
+                                           "(NaN before any call ended)", registry=r)
         self.rule_calls = Counter("dual_aeb_gateway_rule_calls_total",
                                   "rule-service calls by outcome (ok, timeout, error, "
                                   "unavailable, breaker_open, no_time)", ["outcome"], registry=r)
@@ -51,9 +68,10 @@ class GatewayMetrics:
                                    registry=r)
         for outcome in ("ok", "timeout", "error", "unavailable", "breaker_open", "saturated"):
             self.mllm_calls.labels(outcome)
-        for reason in ("mllm_timeout", "mllm_error", "mllm_unavailable",
-                       "rule_service_unavailable"):
-            self.fallbacks.labels(reason)
+        for outcome in WAIT_OUTCOMES:
+            self.mllm_waits.labels(outcome)
+        for reason in FallbackReason:
+            self.fallbacks.labels(reason.value)
         self._children: dict[tuple[Any, ...], Any] = {}
 
     def decision(self, action: str, source: str) -> Any:
@@ -68,6 +86,9 @@ class GatewayMetrics:
 
     def mllm_call(self, outcome: str) -> Any:
         return self._child(self.mllm_calls, outcome)
+
+    def mllm_wait(self, outcome: str) -> Any:
+        return self._child(self.mllm_waits, outcome)
 
     def _child(self, metric: Counter, *labels: str) -> Any:
         key = (id(metric), *labels)

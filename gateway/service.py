@@ -12,13 +12,16 @@ One request, against its deadline `received_at + budget_ms - margin_ms`:
 2. The stream's state takes the frame. The MLLM is wanted when the rule decision is not
    normal, or when `mllm_interval_s` (stream clock) has passed since the stream's last call,
    and only once the stream has a frame. If the stream's one call is in flight, the request
-   waits for that one, unless the stream holds a fresh verdict (then that verdict applies
-   at once); else a call goes out unless the breaker is open or `mllm_max_inflight` calls
-   are out (`mllm_unavailable`, no wait, no queue).
-3. The request waits for the call until its deadline. An answer in time decides (source
-   mllm); otherwise the answer leaves with `mllm_timeout` / `mllm_error` / ..., the call goes
-   on to its own `mllm_deadline_ms`, and its verdict is kept for the stream's later requests
-   while fresh (source mllm_cached).
+   joins that one, unless the stream holds a fresh verdict (then that verdict applies at
+   once); else a call goes out unless the breaker is open (`mllm_unavailable`) or
+   `mllm_max_inflight` calls are out (`mllm_saturated`): no wait, no queue.
+3. The request waits for its call only if the call can plausibly answer before the deadline
+   (`gateway.latency`: the MLLM's recently measured latency, the call's age, the oldest call
+   still out), and then at most until the deadline. An answer in time decides (source mllm);
+   otherwise the answer leaves with `mllm_pending` (the call goes on to its own
+   `mllm_deadline_ms`, and its verdict is kept for the stream's later requests while fresh:
+   source mllm_cached), or with the failure that ended the call (`mllm_timeout`,
+   `mllm_error`, `mllm_unavailable`).
 4. `gateway.arbitration.arbitrate`, then the decision is logged and counted, then answered.
 
 Time: `clock` (default `time.perf_counter`) stamps receipts and deadlines and drives the stream
@@ -36,6 +39,7 @@ import asyncio
 import functools
 import hashlib
 import logging
+import math
 import time
 import uuid
 from collections.abc import Callable
@@ -61,6 +65,7 @@ from .breaker import CircuitBreaker
 from .clients import LocalRuleClient, MllmClient, RuleClient, UpstreamError
 from .config import GatewaySettings
 from .decision_log import DecisionLog
+from .latency import LatencyEstimate, expected_in
 from .metrics import GatewayMetrics
 from .streams import CachedVerdict, StreamState, StreamTable
 
@@ -101,6 +106,7 @@ class _MllmPath:
     verdict: Verdict | None = None
     fallback: FallbackReason | None = None
     call: str = "not_due"  # what this request did: not_due, no_frame, off, sent, joined, ...
+    wait: str | None = None  # for a running call: answered, failed, late, skipped
     waited_ms: float | None = None
 
 
@@ -128,14 +134,19 @@ class DecideService:
                                            reset_s=settings.breaker_reset_s, clock=clock)
         self.mllm_breaker = CircuitBreaker(failures=settings.breaker_failures,
                                            reset_s=settings.breaker_reset_s, clock=clock)
-        self._tasks: set[asyncio.Task[MllmOutcome]] = set()  # <= mllm_max_inflight
+        # the MLLM calls out (<= mllm_max_inflight) and when each was sent (clock)
+        self._inflight: dict[asyncio.Task[MllmOutcome], float] = {}
+        self.mllm_latency = LatencyEstimate(window=settings.mllm_latency_window,
+                                            quantile=settings.mllm_latency_quantile)
         self._hasher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="input-digest")
         # gauges read at scrape time: nothing to set per request
         m = self.metrics
         m.breaker.labels("rule").set_function(lambda: int(self.rule_breaker.state))
         m.breaker.labels("mllm").set_function(lambda: int(self.mllm_breaker.state))
         m.streams.set_function(lambda: len(self.streams))
-        m.mllm_inflight.set_function(lambda: sum(not t.done() for t in self._tasks))
+        m.mllm_inflight.set_function(lambda: sum(not t.done() for t in self._inflight))
+        m.mllm_latency_estimate.set_function(
+            lambda: math.nan if (t := self.mllm_latency.typical()) is None else t)
 
     # -- the request path ------------------------------------------------------------------
 
@@ -200,7 +211,7 @@ class DecideService:
             except OSError as exc:  # a full disk must not withhold a braking decision
                 self.metrics.log_errors.inc()
                 logger.error("decision log write failed (%s): %s", exc, record)
-        return response, functools.partial(self._count, response, budget_ms, t0)
+        return response, functools.partial(self._count, response, budget_ms, t0, path.wait)
 
     async def _rule_decision(self, scene: Scene, scene_json: bytes, deadline: float,
                              on_sent: Callable[[], None]
@@ -274,9 +285,9 @@ class DecideService:
         elif not self.mllm_breaker.allow():
             path.call, path.fallback = "breaker_open", FallbackReason.MLLM_UNAVAILABLE
             self.metrics.mllm_call("breaker_open").inc()
-        elif len(self._tasks) >= self.settings.mllm_max_inflight:
+        elif len(self._inflight) >= self.settings.mllm_max_inflight:
             self.mllm_breaker.release()
-            path.call, path.fallback = "saturated", FallbackReason.MLLM_UNAVAILABLE
+            path.call, path.fallback = "saturated", FallbackReason.MLLM_SATURATED
             self.metrics.mllm_call("saturated").inc()
         else:
             try:
@@ -287,13 +298,8 @@ class DecideService:
                 self.metrics.mllm_call("error").inc()
 
         if task is not None:
-            t = self._clock()
-            if deadline > t:
-                await asyncio.wait((task,), timeout=deadline - t)
-            path.waited_ms = (self._clock() - t) * 1e3
-            if not task.done():
-                path.fallback = FallbackReason.MLLM_TIMEOUT
-            else:
+            await self._await_call(task, deadline, path)
+            if task.done():
                 outcome = task.result()
                 if outcome.kind == "ok" and outcome.episode == state.episode:
                     fresh = outcome.verdict
@@ -311,6 +317,30 @@ class DecideService:
                                    judged_agent_id=cached.judged_agent_id)
         return path
 
+    def expected_in(self, task: asyncio.Task[MllmOutcome]) -> float:
+        """[s] from now until the running call `task` is expected to answer
+        (`gateway.latency.expected_in`)."""
+        now = self._clock()
+        oldest = min((sent for t, sent in self._inflight.items() if not t.done()), default=now)
+        return expected_in(self.mllm_latency.typical(), age_s=now - self._inflight.get(task, now),
+                           oldest_out_s=now - oldest)
+
+    async def _await_call(self, task: asyncio.Task[MllmOutcome], deadline: float,
+                          path: _MllmPath) -> None:
+        """Wait for `task` until `deadline` if it can plausibly answer by then (else not at
+        all: `mllm_pending`); `path.wait` says what came of it."""
+        if not task.done():
+            t = self._clock()
+            if self.expected_in(task) >= deadline - t:  # also when no time is left
+                path.wait, path.fallback = "skipped", FallbackReason.MLLM_PENDING
+                return
+            await asyncio.wait((task,), timeout=deadline - t)
+            path.waited_ms = (self._clock() - t) * 1e3
+            if not task.done():
+                path.wait, path.fallback = "late", FallbackReason.MLLM_PENDING
+                return
+        path.wait = "answered" if task.result().kind == "ok" else "failed"
+
     # -- the background MLLM call ----------------------------------------------------------
 
     def _launch(self, state: StreamState, request: DecideRequest, rule: RuleDecision,
@@ -319,17 +349,21 @@ class DecideService:
         infer = InferRequest(stream_id=request.stream_id, frames=frames,
                              aeb_prompt=rule.aeb_prompt, mode=self.settings.mllm_mode,
                              deadline_ms=self.settings.mllm_deadline_ms)
+        sent_at = self._clock()
         task = asyncio.create_task(self._call_mllm(state, infer, window_end,
                                                    Action(rule.action), rule.critical_agent_id,
-                                                   state.episode))
+                                                   state.episode, sent_at))
         state.inflight = task
-        self._tasks.add(task)
-        task.add_done_callback(self._tasks.discard)
+        self._inflight[task] = sent_at
+        task.add_done_callback(self._call_done)
         return task
+
+    def _call_done(self, task: asyncio.Task[MllmOutcome]) -> None:
+        self._inflight.pop(task, None)
 
     async def _call_mllm(self, state: StreamState, infer: InferRequest, window_end: float,
                          judged: Action, judged_agent: str | None,
-                         episode: int) -> MllmOutcome:
+                         episode: int, sent_at: float) -> MllmOutcome:
         assert self._mllm is not None
         limit_s = infer.deadline_ms / 1e3 + MLLM_CLIENT_SLACK_S if infer.deadline_ms else 60.0
         try:
@@ -344,14 +378,19 @@ class DecideService:
                 self.mllm_breaker.record_success()
             else:
                 self.mllm_breaker.record_failure()
+            if kind == "timeout":  # it ran this long without an answer
+                self.mllm_latency.unanswered(self._clock() - sent_at)
             self.metrics.mllm_call(kind).inc()
             return MllmOutcome(kind, None, episode, str(exc))
         except Exception as exc:  # a bug in a client must not kill the loop's task set
             self.mllm_breaker.record_failure()
             self.metrics.mllm_call("error").inc()
             return MllmOutcome("error", None, episode, f"{type(exc).__name__}: {exc}")
+        latency_s = self._clock() - sent_at
+        self.mllm_latency.answered(latency_s)
         self.mllm_breaker.record_success()
         self.metrics.mllm_call("ok").inc()
+        self.metrics.mllm_call_latency.observe(latency_s)
         verdict = CachedVerdict(response, window_end, judged, judged_agent)
         if state.episode == episode:
             state.verdict = verdict
@@ -379,6 +418,7 @@ class DecideService:
                 "cached": response.source == "mllm_cached",
                 "verdict_action": final.verdict_action, "basis": final.basis},
             "mllm_call": path.call,
+            "mllm_wait": path.wait,
             "action": response.action,
             "brake": response.brake,
             "brake_signal": response.brake_signal,
@@ -388,7 +428,7 @@ class DecideService:
             "total_ms": response.timings_ms.total,
         }
 
-    def _count(self, response: DecideResponse, budget_ms: float, t0: float,
+    def _count(self, response: DecideResponse, budget_ms: float, t0: float, wait: str | None,
                done_at: float | None = None) -> None:
         """Count one answer; `done_at`: when it was ready to leave (default: now)."""
         m = self.metrics
@@ -397,15 +437,20 @@ class DecideService:
         m.decision(response.action, response.source).inc()
         if response.fallback_reason is not None:
             m.fallback(response.fallback_reason).inc()
+        if wait is not None:
+            m.mllm_wait(wait).inc()
         if elapsed * 1e3 > budget_ms:
             m.over_budget.inc()
 
     # -- lifecycle ---------------------------------------------------------------------------
 
     async def warm_up(self, scene: Scene, *, rule_calls: int = 3) -> None:
-        """Run the in-process rule once and open pooled connections to the rule service, so
-        that the first requests do not pay for cold paths (failures here count for nothing)."""
+        """Run the in-process rule once and open pooled connections to the rule service (and
+        the MLLM's, if its client can), so that the first requests and the first measured
+        MLLM call do not pay for cold paths (failures here count for nothing)."""
         self._local.assess_now(scene)
+        if self._mllm is not None:
+            await self._mllm.warm_up()
         scene_json = scene.model_dump_json().encode()
         for _ in range(rule_calls):
             try:
@@ -414,10 +459,11 @@ class DecideService:
                 break
 
     async def aclose(self) -> None:
-        for task in list(self._tasks):
+        tasks = list(self._inflight)
+        for task in tasks:
             task.cancel()
-        if self._tasks:
-            await asyncio.gather(*self._tasks, return_exceptions=True)
+        if tasks:
+            await asyncio.gather(*tasks, return_exceptions=True)
         await self._rule.aclose()
         if self._mllm is not None:
             await self._mllm.aclose()

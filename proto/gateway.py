@@ -45,9 +45,16 @@ class Source(StrEnum):
 
 
 class FallbackReason(StrEnum):
-    MLLM_TIMEOUT = "mllm_timeout"
-    MLLM_ERROR = "mllm_error"
-    MLLM_UNAVAILABLE = "mllm_unavailable"
+    """Why the MLLM, wanted for this request, did not decide it, or that the gateway computed
+    the rule decision itself (docs/gateway.md, "Fallback reason"). `mllm_pending` and
+    `mllm_saturated` say the MLLM is up and busy; the MLLM's circuit breaker counts only
+    errors, absence and calls past their own deadline."""
+
+    MLLM_PENDING = "mllm_pending"  # the stream's call runs and cannot answer in this budget
+    MLLM_SATURATED = "mllm_saturated"  # mllm_max_inflight calls out: no call sent
+    MLLM_TIMEOUT = "mllm_timeout"  # the call outlived its own deadline (mllm_deadline_ms)
+    MLLM_ERROR = "mllm_error"  # the MLLM answered an error, or refused this input
+    MLLM_UNAVAILABLE = "mllm_unavailable"  # not there (refused, 503), or its breaker is open
     RULE_SERVICE_UNAVAILABLE = "rule_service_unavailable"
 
 

@@ -99,6 +99,9 @@ class SimulatedMllm:
             await asyncio.sleep(self.latency_s)
         return response
 
+    async def warm_up(self) -> None:  # nothing to open
+        pass
+
     async def aclose(self) -> None:
         return None
 

@@ -7,7 +7,12 @@ import base64
 from pathlib import Path
 
 from bench.live import free_port, live, wait_ready  # noqa: F401  (one copy, shared)
-from gateway.clients import UpstreamRejected, UpstreamTimeout, UpstreamUnavailable
+from gateway.clients import (
+    UpstreamFailed,
+    UpstreamRejected,
+    UpstreamTimeout,
+    UpstreamUnavailable,
+)
 from proto import (
     Action,
     Answers,
@@ -102,9 +107,14 @@ class FakeMllm:
                 raise UpstreamTimeout("fake MLLM late")
             if self.fail == "rejected":
                 raise UpstreamRejected("fake MLLM: 422 frames[0] undecodable")
+            if self.fail == "error":
+                raise UpstreamFailed("fake MLLM: 500 model failure")
             return infer_response(self.action, self.p)
         finally:
             self.concurrent -= 1
+
+    async def warm_up(self) -> None:  # nothing to open
+        pass
 
     async def aclose(self) -> None:
         return None

@@ -133,15 +133,20 @@ def metric(client: httpx.Client, url: str, name: str) -> float:
 def test_normal_path(urls: dict[str, str]) -> None:
     gw = urls["gw_normal"]
     with httpx.Client(timeout=5) as client:
-        post(client, gw, decide_body("warm", 0.0, budget_ms=2000))  # cold connections
-        clear, _ = post(client, gw, decide_body("n-1", 0.0))
+        # cold connections; two calls, so that a slow first one does not set the latency the
+        # gateway expects of the MLLM (it waits for calls expected within the budget)
+        for stream in ("warm", "warm-2"):
+            post(client, gw, decide_body(stream, 0.0, budget_ms=2000))
+        # a budget the fake's 5 ms answer fits in on a loaded machine too: these requests
+        # must wait for their calls
+        clear, _ = post(client, gw, decide_body("n-1", 0.0, budget_ms=1000))
         assert clear["rule"]["action"] == "normal"
         # the MLLM (healthy, says early_warning) decides fresh: it escalates
         assert (clear["action"], clear["source"], clear["brake_signal"]) == ("early_warning",
                                                                              "mllm", 0.3)
         assert clear["fallback_reason"] is None and clear["mllm"]["model"] == "fake-mllm"
         # rule emergency brake with contact in 1.04 s > the 1.0 s floor: de-escalated
-        truck, _ = post(client, gw, decide_body("n-2", 0.0, ahead_m=15.0))
+        truck, _ = post(client, gw, decide_body("n-2", 0.0, ahead_m=15.0, budget_ms=1000))
         assert truck["rule"]["action"] == "emergency_braking"
         assert (truck["action"], truck["brake"], truck["source"]) == ("early_warning", False,
                                                                       "mllm")
@@ -152,8 +157,8 @@ def test_normal_path(urls: dict[str, str]) -> None:
                                                                       True, "rule")
         assert "safety floor" in close["reason"] and close["brake_signal"] == 1.0
         assert metric(client, gw, 'dual_aeb_gateway_decisions_total{action="early_warning"'
-                      ',source="mllm"}') == 3
-        assert metric(client, gw, "dual_aeb_gateway_mllm_calls_total{outcome=\"ok\"}") == 4
+                      ',source="mllm"}') == 4
+        assert metric(client, gw, "dual_aeb_gateway_mllm_calls_total{outcome=\"ok\"}") == 5
         bad = client.post(gw + "/v1/decide", json={"stream_id": "x", "timestamp": 0})
         assert bad.status_code == 422 and "scene" in bad.text
         big = client.post(gw + "/v1/decide", content=b"x" * 4_100_000)
@@ -185,7 +190,8 @@ def test_slow_mllm_answers_within_budget_then_the_cached_verdict(urls: dict[str,
         post(client, gw, decide_body("warm", 0.0, frame=None))
         first, elapsed = post(client, gw, decide_body("s-1", 0.0, budget_ms=50))
         assert_in_budget([(elapsed, 50.0)], slack_ms=STALL_MS)
-        assert (first["source"], first["fallback_reason"]) == ("rule", "mllm_timeout")
+        # nothing measured yet: it waited for the call, which outlived its budget
+        assert (first["source"], first["fallback_reason"]) == ("rule", "mllm_pending")
         assert first["action"] == first["rule"]["action"] == "normal"
         time.sleep(0.4)  # the call (0.3 s) finishes in the background
         later, _ = post(client, gw, decide_body("s-1", 0.5, budget_ms=50))
@@ -201,7 +207,7 @@ def check_hung_answers(results: list[tuple[dict, float, float]],
     for out, _, _ in results:
         # with a 20 ms budget on a loaded machine the rule service may get too little time
         # too; then the in-process decision, equally right, and that reason
-        assert out["fallback_reason"] in ("mllm_timeout", "rule_service_unavailable")
+        assert out["fallback_reason"] in ("mllm_pending", "rule_service_unavailable")
         assert (out["source"], out["action"], out["brake"]) == ("rule", expected.action, True)
         assert out["rule"]["time_to_collision"] == expected.time_to_collision
     assert_in_budget([(elapsed, budget) for _, elapsed, budget in results], client_slack_ms)
@@ -220,8 +226,13 @@ def test_hung_mllm_every_answer_within_budget(urls: dict[str, str]) -> None:
                                                         budget_ms=budget))
             results.append((out, elapsed, budget))
         check_hung_answers(results)
-        timeouts = metric(client, gw, 'dual_aeb_gateway_fallbacks_total{reason="mllm_timeout"}')
-        assert timeouts >= 0.9 * 30
+        pending = metric(client, gw, 'dual_aeb_gateway_fallbacks_total{reason="mllm_pending"}')
+        assert pending == sum(out["fallback_reason"] == "mllm_pending" for out, _, _ in results)
+        # once a call has outlived a request's wait, no request waits for the hung MLLM
+        waited = sum(out["timings_ms"]["mllm"] is not None for out, _, _ in results)
+        assert waited <= 3
+        assert metric(client, gw, 'dual_aeb_gateway_mllm_waits_total{outcome="skipped"}') \
+            == 30 - waited
         assert metric(client, gw, "dual_aeb_gateway_over_budget_total") <= 0.1 * 30
 
 
@@ -251,9 +262,9 @@ def test_dead_mllm_breaker_opens_and_latency_falls_to_the_rule_path(
     gw, rule = urls["gw_dead_mllm"], urls["rule"]
     with httpx.Client(timeout=5) as client:
         outs = [post(client, gw, decide_body("d-1", i * 0.1, ahead_m=15.0)) for i in range(30)]
-        # (a call the loaded OS did not run within the budget would read mllm_timeout)
+        # (a call the loaded OS did not run within the budget would read mllm_pending)
         assert {o["fallback_reason"] for o, _ in outs[:3]} <= {"mllm_unavailable",
-                                                                "mllm_timeout"}
+                                                                "mllm_pending"}
         assert {o["fallback_reason"] for o, _ in outs[3:]} == {"mllm_unavailable"}
         assert metric(client, gw, 'dual_aeb_gateway_mllm_calls_total{outcome="unavailable"}') \
             == 3

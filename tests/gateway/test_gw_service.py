@@ -58,18 +58,19 @@ def test_non_normal_rule_asks_every_time_but_one_call_in_flight() -> None:
         svc = service(rule=FakeRule(rule_decision("emergency_braking", 1.5)), mllm=mllm)
         outs = [await svc.decide(request("car", i * 0.05, budget_ms=20)) for i in range(6)]
         assert len(mllm.requests) == 1 and mllm.max_concurrent == 1
-        assert {o.fallback_reason for o in outs} == {FallbackReason.MLLM_TIMEOUT}
+        assert {o.fallback_reason for o in outs} == {FallbackReason.MLLM_PENDING}
         assert all(o.action == "emergency_braking" and o.source == "rule" for o in outs)
         await asyncio.sleep(0.25)  # the call ends in the background
         out = await svc.decide(request("car", 0.4, budget_ms=20))  # sends the next call
         assert (out.source, out.fallback_reason) == (Source.MLLM_CACHED,
-                                                     FallbackReason.MLLM_TIMEOUT)
+                                                     FallbackReason.MLLM_PENDING)
         # while that call runs, the fresh verdict applies at once: no waiting on the call
         t = time.perf_counter()
         out = await svc.decide(request("car", 0.45, budget_ms=20))
         assert (time.perf_counter() - t) * 1e3 < 10
         assert (out.source, out.fallback_reason, out.mllm_age_s) == (Source.MLLM_CACHED, None,
                                                                      0.45)
+        await asyncio.sleep(0)  # (a call not waited for starts once the request is answered)
         assert len(mllm.requests) == 2
         await svc.aclose()
     run(body)
@@ -83,7 +84,7 @@ def test_slow_mllm_answer_in_budget_then_cached_verdict() -> None:
         first = await svc.decide(request("car", 0.0, budget_ms=30))
         elapsed_ms = (time.perf_counter() - t) * 1e3
         assert elapsed_ms < 30
-        assert (first.source, first.fallback_reason) == (Source.RULE, FallbackReason.MLLM_TIMEOUT)
+        assert (first.source, first.fallback_reason) == (Source.RULE, FallbackReason.MLLM_PENDING)
         await asyncio.sleep(0.2)
         later = await svc.decide(request("car", 0.5, budget_ms=30))
         assert (later.source, later.action, later.brake_signal) == (Source.MLLM_CACHED,
@@ -147,7 +148,7 @@ def test_metrics_count_and_gauges_read_the_live_state() -> None:
         assert sample(svc, "dual_aeb_gateway_mllm_inflight") == 3
         assert sample(svc, "dual_aeb_gateway_decisions_total", action="early_warning",
                       source="rule") == 3
-        assert sample(svc, "dual_aeb_gateway_fallbacks_total", reason="mllm_timeout") == 3
+        assert sample(svc, "dual_aeb_gateway_fallbacks_total", reason="mllm_pending") == 3
         assert sample(svc, "dual_aeb_gateway_rule_calls_total", outcome="ok") == 3
         await asyncio.sleep(0.3)
         assert sample(svc, "dual_aeb_gateway_mllm_inflight") == 0
@@ -189,9 +190,13 @@ def test_bounded_concurrency_towards_the_mllm() -> None:
         svc = service(rule=FakeRule(rule_decision("early_warning", 2.5)), mllm=mllm,
                       mllm_max_inflight=2, budget_ms=10)
         outs = [await svc.decide(request(f"car-{i}", 0.0)) for i in range(5)]
+        await asyncio.sleep(0)
         assert len(mllm.requests) == 2
-        assert [o.fallback_reason for o in outs] == [FallbackReason.MLLM_TIMEOUT] * 2 + \
-            [FallbackReason.MLLM_UNAVAILABLE] * 3
+        assert [o.fallback_reason for o in outs] == [FallbackReason.MLLM_PENDING] * 2 + \
+            [FallbackReason.MLLM_SATURATED] * 3
+        assert sample(svc, "dual_aeb_gateway_fallbacks_total", reason="mllm_saturated") == 3
+        assert sample(svc, "dual_aeb_gateway_mllm_calls_total", outcome="saturated") == 3
+        assert svc.mllm_breaker.state == 0  # busy is not broken
         await svc.aclose()
     run(body)
 

@@ -37,6 +37,12 @@ def assert_children_stop(kids: list[int], timeout_s: float = 5.0) -> None:
     assert not any(alive(k) for k in kids)
 
 
+def served(pid: int) -> str:
+    """Which service a `dual-aeb serve <name>` child runs."""
+    argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    return argv[argv.index(b"serve") + 1].decode()
+
+
 def run_up(tmp_path: Path, *extra: str, stop: signal.Signals, timeout_s: float) -> None:
     ports = {"gateway": free_port(), "rule": free_port(), "mllm": free_port()}
     proc = subprocess.Popen(
@@ -59,6 +65,11 @@ def run_up(tmp_path: Path, *extra: str, stop: signal.Signals, timeout_s: float) 
         assert answer["rule"]["critical_agent_id"] == "veh-7"
         kids = children_of(proc.pid)
         assert len(kids) == (2 if "--no-mllm" in extra else 3)
+        own = os.getpriority(os.PRIO_PROCESS, 0)
+        nice = {served(kid): os.getpriority(os.PRIO_PROCESS, kid) for kid in kids}
+        assert nice["rule"] == nice["gateway"] == own
+        if "--no-mllm" not in extra:
+            assert nice["mllm"] == min(19, own + 10)  # --mllm-nice's default
         proc.send_signal(stop)
         assert proc.wait(timeout=20) == 0
         assert_children_stop(kids)
@@ -138,3 +149,24 @@ def test_up_leaves_the_floor_to_the_gateway_when_the_trained_model_ships(
     up.add_arguments(parser)
     children = {name: cmd for name, _, cmd in up._children(parser.parse_args([]))}
     assert "--hard-brake-floor-s" not in children["gateway"]
+
+
+def test_up_lowers_the_mllm_services_cpu_priority_only() -> None:
+    import argparse
+
+    from cli import up
+
+    parser = argparse.ArgumentParser()
+    up.add_arguments(parser)
+    assert up.niceness(parser.parse_args([])) == {"mllm": 10}
+    assert up.niceness(parser.parse_args(["--mllm-nice", "0"])) == {"mllm": 0}
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--mllm-nice", "-5"])  # raising a priority is not up's to do
+    own = os.getpriority(os.PRIO_PROCESS, 0)
+    for nice in (0, 7):
+        child = up.spawn([sys.executable, "-c", "import time; time.sleep(30)"], nice=nice)
+        try:
+            assert os.getpriority(os.PRIO_PROCESS, child.pid) == min(19, own + nice)
+        finally:
+            child.kill()
+            child.wait()

@@ -146,7 +146,7 @@ def test_a_verdict_is_not_used_before_its_simulated_latency() -> None:
     assert used[0] == (pytest.approx(0.8), 0)  # the first tick after 0.75 s
     before = [r for r, d in zip(decider.responses, log.decisions, strict=True) if d.t < 0.75]
     assert all(r.source == "rule" for r in before)
-    assert before[0].fallback_reason == "mllm_timeout"  # the call it sent was still pending
+    assert before[0].fallback_reason == "mllm_pending"  # the call it sent was still running
 
 
 def _comparable(record) -> dict:
@@ -180,9 +180,9 @@ def test_decisions_do_not_depend_on_the_machine() -> None:
     assert runs[0] == runs[1]
     answers = runs[0][1]
     assert {"rule", "mllm_cached"} <= {source for _, source, *_ in answers}
-    assert "mllm_timeout" in {fallback for _, _, _, fallback, *_ in answers}  # while pending
-    # a request that waits for the pending call waits its budget less the margin: 45 ms
-    assert {mllm_ms for *_, mllm_ms, _ in answers} <= {None, 0.0, 45.0}
+    assert "mllm_pending" in {fallback for _, _, _, fallback, *_ in answers}  # while running
+    # only the first call, with no latency measured yet, is waited for: budget less margin
+    assert [mllm_ms for *_, mllm_ms, _ in answers if mllm_ms is not None] == [45.0]
 
 
 def test_the_closed_loop_records_what_the_gateway_answered_and_logged(tmp_path: Path) -> None:

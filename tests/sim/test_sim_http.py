@@ -52,6 +52,9 @@ class _StandInMllm:
                                    batch_size=1,
                                    timings_ms=proto.InferTimings(queue=0.0, compute=0.0))
 
+    async def warm_up(self) -> None:  # nothing to open
+        pass
+
     async def aclose(self) -> None:
         pass
 

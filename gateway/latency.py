@@ -1,0 +1,77 @@
+"""How long the MLLM takes, and whether a request should wait for a call. Pure, no I/O.
+
+    estimate = LatencyEstimate(window=16, quantile=0.9)
+    estimate.answered(0.012)                 # a call that answered after 12 ms
+    estimate.unanswered(4.25)                # a call that ended unanswered after 4.25 s
+    left = expected_in(estimate.typical(), age_s=0.0, oldest_out_s=0.03)
+    wait = left < time_to_deadline
+
+Why: a request waits for an MLLM call only when the call can plausibly answer within the
+request's budget; otherwise waiting costs the rule's decision its time and gains nothing.
+The evidence is the gateway's own calls, measured on its clock from sending to answer (so
+the MLLM's queueing and batching are in them):
+
+- `typical`: the `quantile` of the last `window` calls' latencies, the floor(q n)-th smallest
+  of n (at least the smallest): answered calls, and calls that ended unanswered at their own
+  deadline, entered with the time they ran (at least that long). None before any call ended.
+  Rounding down, one slow outlier among the first few calls (a cold connection, the model's
+  first run) stops counting once a second call is in.
+- A call still out for `b` seconds has not answered in `b`: the MLLM takes at least that now.
+
+`expected_in` turns these into the time from now until a call of a given age answers: on
+schedule (younger than typical), the rest of the typical latency; overdue, or nothing
+measured yet, as long again as it has run (so a new call with nothing known is waited for,
+and a call that outlived one request's wait is not waited for by the next); never sooner
+than the oldest call still out says.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+__all__ = ["LatencyEstimate", "expected_in"]
+
+
+class LatencyEstimate:
+    """The recent latencies of the MLLM's calls and their high quantile."""
+
+    def __init__(self, *, window: int = 16, quantile: float = 0.9) -> None:
+        if window < 1 or not 0 < quantile <= 1:
+            raise ValueError("window must be >= 1 and 0 < quantile <= 1")
+        self._samples: deque[float] = deque(maxlen=window)
+        self._quantile = quantile
+        self._typical: float | None = None
+
+    def __len__(self) -> int:
+        return len(self._samples)
+
+    def answered(self, latency_s: float) -> None:
+        """A call that answered after `latency_s` [s]."""
+        self._add(latency_s)
+
+    def unanswered(self, elapsed_s: float) -> None:
+        """A call that ended without an answer (its own deadline) after `elapsed_s` [s]: the
+        MLLM took at least that long."""
+        self._add(elapsed_s)
+
+    def _add(self, seconds: float) -> None:
+        self._samples.append(max(0.0, seconds))
+        ordered = sorted(self._samples)
+        self._typical = ordered[max(0, math.floor(self._quantile * len(ordered)) - 1)]
+
+    def typical(self) -> float | None:
+        """[s] the `quantile` of the window's latencies (rounded down to a sample); None
+        before any call ended."""
+        return self._typical
+
+
+def expected_in(typical_s: float | None, *, age_s: float, oldest_out_s: float = 0.0) -> float:
+    """[s] from now until a call that has run `age_s` (0: one sent now) is expected to answer,
+    given the typical latency (`LatencyEstimate.typical`) and how long the oldest call still
+    out has run (`oldest_out_s`, this one included)."""
+    if typical_s is not None and age_s < typical_s:
+        left = typical_s - age_s  # on schedule
+    else:
+        left = age_s  # overdue, or nothing measured: as long again as it has run
+    return max(left, oldest_out_s - age_s, 0.0)

@@ -1,0 +1,89 @@
+"""The MLLM latency estimate and the time a call is expected to take (gateway.latency)."""
+
+from __future__ import annotations
+
+import pytest
+
+from gateway.latency import LatencyEstimate, expected_in
+
+
+def test_nothing_measured_before_a_call_ends() -> None:
+    estimate = LatencyEstimate()
+    assert estimate.typical() is None and len(estimate) == 0
+
+
+def test_the_typical_latency_is_a_high_quantile_of_the_window() -> None:
+    estimate = LatencyEstimate(window=10, quantile=0.9)
+    for ms in (10, 12, 11, 9, 10, 13, 10, 11, 300, 12):
+        estimate.answered(ms / 1e3)
+    assert estimate.typical() == pytest.approx(0.013)  # the 9th of 10, not the 300
+    estimate.answered(0.5)  # two slow ones of the last ten: the quantile sees them
+    assert estimate.typical() == pytest.approx(0.3)
+    median = LatencyEstimate(window=4, quantile=0.5)
+    for s in (3.0, 1.0, 2.0, 4.0):
+        median.answered(s)
+    assert median.typical() == 2.0
+
+
+def test_one_slow_first_call_stops_counting_once_a_second_is_in() -> None:
+    """A cold connection or the model's first run: the 0.9 quantile of two calls is the
+    faster one."""
+    estimate = LatencyEstimate(window=16, quantile=0.9)
+    estimate.answered(0.11)
+    assert estimate.typical() == pytest.approx(0.11)  # all there is
+    estimate.answered(0.015)
+    assert estimate.typical() == pytest.approx(0.015)
+    for _ in range(8):
+        estimate.answered(1.21)  # slow from now on: the quantile follows
+    assert estimate.typical() == pytest.approx(1.21)
+
+
+def test_the_window_forgets_old_calls() -> None:
+    estimate = LatencyEstimate(window=4, quantile=1.0)
+    estimate.answered(1.21)
+    for _ in range(4):
+        estimate.answered(0.01)
+    assert len(estimate) == 4 and estimate.typical() == pytest.approx(0.01)
+
+
+def test_a_call_that_ran_out_its_deadline_counts_as_at_least_that_long() -> None:
+    estimate = LatencyEstimate(window=4, quantile=0.9)
+    estimate.unanswered(4.25)
+    assert estimate.typical() == 4.25
+    estimate.unanswered(4.25)
+    estimate.answered(0.01)
+    assert estimate.typical() == 4.25
+
+
+def test_invalid_windows_are_refused() -> None:
+    with pytest.raises(ValueError):
+        LatencyEstimate(window=0)
+    with pytest.raises(ValueError):
+        LatencyEstimate(quantile=0.0)
+
+
+def test_with_nothing_known_a_new_call_is_expected_at_once_and_an_old_one_as_long_again(
+        ) -> None:
+    assert expected_in(None, age_s=0.0) == 0.0  # so the first call is waited for
+    assert expected_in(None, age_s=0.05) == 0.05  # it outlived one request's wait
+
+
+def test_on_schedule_the_rest_of_the_typical_latency() -> None:
+    assert expected_in(1.21, age_s=0.0) == pytest.approx(1.21)
+    assert expected_in(1.21, age_s=1.0) == pytest.approx(0.21)
+    assert expected_in(0.01, age_s=0.0) == pytest.approx(0.01)
+
+
+def test_overdue_calls_are_expected_to_take_as_long_again() -> None:
+    # typically 10 ms, but this one has run 60 ms: the MLLM just became slow or hung
+    assert expected_in(0.01, age_s=0.06) == pytest.approx(0.06)
+
+
+def test_a_call_still_out_bounds_a_new_one() -> None:
+    # nothing answered yet, one call out for 50 ms: a new call takes at least that long
+    assert expected_in(None, age_s=0.0, oldest_out_s=0.05) == pytest.approx(0.05)
+    # typically 10 ms, and a call out for 80 ms: the MLLM is slower than the window says
+    assert expected_in(0.01, age_s=0.0, oldest_out_s=0.08) == pytest.approx(0.08)
+    assert expected_in(0.01, age_s=0.0, oldest_out_s=0.005) == pytest.approx(0.01)
+    # this call is the oldest: the bound says nothing new about it
+    assert expected_in(1.21, age_s=0.5, oldest_out_s=0.5) == pytest.approx(0.71)
