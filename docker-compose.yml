@@ -3,6 +3,14 @@
 #   docker compose up -d                        # CPU: rule 8101, MLLM 8102, gateway 8100
 #   docker compose --profile jetson up -d rule mllm-jetson gateway     # on a Jetson (Orin)
 #
+# Three MLLM replicas (mllm, mllm-2, mllm-3; host ports 8102-8104), the gateway calling each
+# by name and sending each call to the least-loaded healthy one (docs/gateway.md):
+#   DUAL_AEB_GATEWAY_MLLM_URLS=http://mllm:8102,http://mllm-2:8102,http://mllm-3:8102 \
+#     docker compose --profile replicas up -d
+# (`--scale mllm=N` is not the way: the replicas would share one host port, and the gateway
+# would see one name behind Docker's DNS round robin, not each replica's load and health.)
+# The rule service's worker processes: DUAL_AEB_RULE_WORKERS (default 1).
+#
 # Configuration is by environment: DUAL_AEB_RULE_*, DUAL_AEB_MLLM_*, DUAL_AEB_GATEWAY_*
 # (every settings field of each service; see docs/gateway.md for the gateway's).
 # Published ports bind to ${DUAL_AEB_BIND:-127.0.0.1}; set DUAL_AEB_BIND=0.0.0.0 to serve
@@ -13,6 +21,24 @@ x-healthcheck: &healthcheck
   timeout: 3s
   retries: 3
 
+# one MLLM replica; `mllm` below and the named replicas of the `replicas` profile share it
+x-mllm: &mllm
+  build:
+    context: .
+    dockerfile: docker/mllm.Dockerfile
+  image: dual-aeb/mllm:0.1.0
+  environment:
+    DUAL_AEB_MLLM_HOST: 0.0.0.0
+    DUAL_AEB_MLLM_PORT: "8102"
+    DUAL_AEB_MLLM_CACHE_DIR: /var/cache/dual-aeb
+  volumes:
+    - mllm-cache:/var/cache/dual-aeb
+  healthcheck:
+    <<: *healthcheck
+    test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8102/readyz', timeout=2)"]
+    start_period: 300s  # the first start builds the embedded tiny model
+  restart: unless-stopped
+
 services:
   rule:
     build:
@@ -22,6 +48,7 @@ services:
     environment:
       DUAL_AEB_RULE_HOST: 0.0.0.0
       DUAL_AEB_RULE_PORT: "8101"
+      DUAL_AEB_RULE_WORKERS: "${DUAL_AEB_RULE_WORKERS:-1}"
     ports:
       - "${DUAL_AEB_BIND:-127.0.0.1}:8101:8101"
     healthcheck:
@@ -31,23 +58,29 @@ services:
     restart: unless-stopped
 
   mllm:
-    build:
-      context: .
-      dockerfile: docker/mllm.Dockerfile
-    image: dual-aeb/mllm:0.1.0
-    environment:
-      DUAL_AEB_MLLM_HOST: 0.0.0.0
-      DUAL_AEB_MLLM_PORT: "8102"
-      DUAL_AEB_MLLM_CACHE_DIR: /var/cache/dual-aeb
-    volumes:
-      - mllm-cache:/var/cache/dual-aeb
+    <<: *mllm
     ports:
       - "${DUAL_AEB_BIND:-127.0.0.1}:8102:8102"
-    healthcheck:
-      <<: *healthcheck
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8102/readyz', timeout=2)"]
-      start_period: 300s  # the first start builds the embedded tiny model
-    restart: unless-stopped
+
+  # more replicas: each its own container and host port; they start once `mllm` is healthy,
+  # so that the first start's tiny-model build in the shared cache is done once
+  mllm-2:
+    <<: *mllm
+    profiles: ["replicas"]
+    ports:
+      - "${DUAL_AEB_BIND:-127.0.0.1}:8103:8102"
+    depends_on:
+      mllm:
+        condition: service_healthy
+
+  mllm-3:
+    <<: *mllm
+    profiles: ["replicas"]
+    ports:
+      - "${DUAL_AEB_BIND:-127.0.0.1}:8104:8102"
+    depends_on:
+      mllm:
+        condition: service_healthy
 
   mllm-jetson:
     profiles: ["jetson"]
@@ -84,7 +117,8 @@ services:
       DUAL_AEB_GATEWAY_HOST: 0.0.0.0
       DUAL_AEB_GATEWAY_PORT: "8100"
       DUAL_AEB_GATEWAY_RULE_URL: http://rule:8101
-      DUAL_AEB_GATEWAY_MLLM_URL: http://mllm:8102
+      # the MLLM replicas, comma-separated (the `replicas` profile: add mllm-2, mllm-3)
+      DUAL_AEB_GATEWAY_MLLM_URLS: "${DUAL_AEB_GATEWAY_MLLM_URLS:-http://mllm:8102}"
       DUAL_AEB_GATEWAY_LOG_PATH: /var/lib/dual-aeb/decisions.jsonl
       DUAL_AEB_GATEWAY_BUDGET_MS: "${DUAL_AEB_GATEWAY_BUDGET_MS:-50}"
       # 2.0 s while the MLLM serves the embedded, untrained model (the rule's default

@@ -3,6 +3,7 @@
     dual-aeb up                      # 127.0.0.1: gateway 8100, rule 8101, MLLM 8102
     dual-aeb up --model DIR          # the MLLM serves DIR instead of the embedded tiny model
     dual-aeb up --no-mllm            # rule path only
+    dual-aeb up --rule-workers 2     # the rule service with two worker processes on its port
 
 Each runs as a child process (`dual-aeb serve ...`); this waits until all three answer
 /readyz, prints their URLs and a curl example, and on Ctrl-C or SIGTERM stops them
@@ -55,6 +56,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default="127.0.0.1", help="interface of all three")
     parser.add_argument("--gateway-port", type=int, default=8100)
     parser.add_argument("--rule-port", type=int, default=8101)
+    parser.add_argument("--rule-workers", type=_positive, default=1,
+                        help="worker processes of the rule service on its one port "
+                        "(`dual-aeb serve rule --workers`)")
     parser.add_argument("--mllm-port", type=int, default=8102)
     parser.add_argument("--model", type=Path, default=None,
                         help="MLLM model directory (default: the trained model shipped in the "
@@ -74,6 +78,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "CPU the slow path must not starve the quick one")
 
 
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected 1 or more, got {value}")
+    return value
+
+
 def _niceness(text: str) -> int:
     value = int(text)
     if not 0 <= value <= 19:
@@ -91,7 +102,8 @@ def _children(args: argparse.Namespace) -> list[tuple[str, str, list[str]]]:
     serve = [sys.executable, "-m", "cli.main", "serve"]
     url = f"http://{args.host}:%d"
     out = [("rule", url % args.rule_port,
-            [*serve, "rule", "--host", args.host, "--port", str(args.rule_port)])]
+            [*serve, "rule", "--host", args.host, "--port", str(args.rule_port),
+             "--workers", str(args.rule_workers)])]
     mllm_url = "" if args.no_mllm else url % args.mllm_port
     if not args.no_mllm:
         model = ["--model", str(args.model)] if args.model else []

@@ -3,7 +3,7 @@
 Well-formed decide requests are served by `gateway.fastpath.DecideFastPath` (the same call,
 without FastAPI's per-request layers); the route here answers the rest and documents it.
 
-    app = create_app(GatewaySettings(rule_url=..., mllm_url=...))
+    app = create_app(GatewaySettings(rule_url=..., mllm_urls=[...]))
     uvicorn.run(app, host="127.0.0.1", port=8100)
 
 The service (HTTP clients, decision log, breakers) is built in the app's lifespan and shut
@@ -15,7 +15,7 @@ from __future__ import annotations
 import gc
 import time
 import uuid
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Sequence
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
@@ -68,15 +68,19 @@ class _GatewayApp(FastAPI):
 
 
 def build_service(settings: GatewaySettings, *, rule: RuleClient | None = None,
-                  local_rule: LocalRuleClient | None = None, mllm: MllmClient | None = None,
+                  local_rule: LocalRuleClient | None = None,
+                  mllm: MllmClient | Sequence[MllmClient] | None = None,
                   metrics: GatewayMetrics | None = None,
                   clock: Callable[[], float] = time.perf_counter) -> DecideService:
-    """A `DecideService` with HTTP clients for whatever is not given (call in a loop)."""
+    """A `DecideService` with HTTP clients for whatever is not given (call in a loop): one
+    MLLM client per replica of `settings.mllm_urls`, each with up to `mllm_max_inflight`
+    connections."""
     if rule is None:
         kind = FastRuleClient if settings.rule_client == "fast" else HttpRuleClient
         rule = kind(settings.rule_url, max_connections=settings.rule_max_connections)
-    if mllm is None and settings.mllm_url:
-        mllm = HttpMllmClient(settings.mllm_url, max_connections=settings.mllm_max_inflight)
+    if mllm is None:
+        mllm = [HttpMllmClient(url, max_connections=settings.mllm_max_inflight)
+                for url in settings.mllm_urls]
     log = open_log(settings)
     local_rule = local_rule or LocalRuleClient.from_environment()
     return DecideService(settings, rule=rule, local_rule=local_rule, mllm=mllm, log=log,
@@ -84,7 +88,8 @@ def build_service(settings: GatewaySettings, *, rule: RuleClient | None = None,
 
 
 def create_app(settings: GatewaySettings | None = None, *, rule: RuleClient | None = None,
-               local_rule: LocalRuleClient | None = None, mllm: MllmClient | None = None,
+               local_rule: LocalRuleClient | None = None,
+               mllm: MllmClient | Sequence[MllmClient] | None = None,
                clock: Callable[[], float] = time.perf_counter) -> FastAPI:
     settings = settings or GatewaySettings()
     metrics = GatewayMetrics()

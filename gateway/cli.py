@@ -2,7 +2,9 @@
 
 Every setting of `gateway.config.GatewaySettings` is a flag here (`--budget-ms 40`,
 `--allow-deescalation false`) and an environment variable (`DUAL_AEB_GATEWAY_BUDGET_MS=40`);
-a flag wins over the environment.
+a flag wins over the environment. `--mllm-url URL` (alias of `--mllm-urls`) may be repeated,
+one MLLM replica each: `--mllm-url http://127.0.0.1:8102 --mllm-url http://127.0.0.1:8103`;
+`--mllm-url ""` runs the rule path only.
 """
 
 from __future__ import annotations
@@ -12,13 +14,14 @@ import argparse
 from services.common.settings import add_model_arguments
 from services.common.settings import settings_from_args as _settings_from_args
 
-from .config import GatewaySettings
+from .config import MLLM_URL_ALIAS, GatewaySettings
 
 __all__ = ["add_arguments", "run", "settings_from_args"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_model_arguments(parser, GatewaySettings)
+    add_model_arguments(parser, GatewaySettings,
+                        aliases={"mllm_urls": [f"--{MLLM_URL_ALIAS.replace('_', '-')}"]})
 
 
 def settings_from_args(args: argparse.Namespace) -> GatewaySettings:

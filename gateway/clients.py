@@ -174,12 +174,13 @@ class FastRuleClient:
 
 
 class HttpMllmClient:
-    """`POST {base_url}/v1/infer`; at most `max_connections` calls at once."""
+    """`POST {base_url}/v1/infer`; at most `max_connections` calls at once (one replica)."""
 
     def __init__(self, base_url: str, *, max_connections: int = 8,
                  transport: httpx.AsyncBaseTransport | None = None) -> None:
-        self._url = base_url.rstrip("/") + "/v1/infer"
-        self._ready_url = base_url.rstrip("/") + "/readyz"
+        self.base_url = base_url.rstrip("/")
+        self._url = self.base_url + "/v1/infer"
+        self._ready_url = self.base_url + "/readyz"
         self._client = httpx.AsyncClient(
             limits=httpx.Limits(max_connections=max_connections,
                                 max_keepalive_connections=max_connections),

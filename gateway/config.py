@@ -3,23 +3,84 @@
 Every field is reachable three ways, later ones winning: its default below, the environment
 (`DUAL_AEB_GATEWAY_<FIELD>`, e.g. `DUAL_AEB_GATEWAY_BUDGET_MS=40`) and a CLI flag of
 `dual-aeb serve gateway` (`--budget-ms 40`). Unknown keys are refused.
+
+The MLLM replicas, `mllm_urls`, are a list: the flag `--mllm-urls URL` (alias `--mllm-url`)
+may be repeated, and the environment's `DUAL_AEB_GATEWAY_MLLM_URLS` (alias, from the days of
+one replica: `DUAL_AEB_GATEWAY_MLLM_URL`) takes one URL, a comma-separated list or a JSON
+list; `GatewaySettings(mllm_url=...)` is the same alias. An empty value means no MLLM.
 """
 
 from __future__ import annotations
 
+import json
+import os
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import Field, field_validator, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic.fields import FieldInfo
+from pydantic_settings import (
+    BaseSettings,
+    NoDecode,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+)
 
 from proto import Mode
 
 from .arbitration import ArbitrationConfig, signal_problem
 
-__all__ = ["GatewaySettings"]
+__all__ = ["MLLM_URL_ALIAS", "GatewaySettings", "parse_url_list"]
 
 _A = ArbitrationConfig.model_fields
+MLLM_URL_ALIAS = "mllm_url"  # the field's name while the gateway took one MLLM
+_ENV_PREFIX = "DUAL_AEB_GATEWAY_"
+
+
+def parse_url_list(value: object) -> object:
+    """Base URLs from a string (one URL, a comma-separated list, or a JSON list) or a
+    sequence of such strings; empty items dropped, so "" and None are no URL at all. Other
+    input is returned as given, for the field's own validation to name."""
+    if value is None:
+        return ()
+    items = [value] if isinstance(value, str) else value
+    if not isinstance(items, (list, tuple)):
+        return value
+    urls: list[str] = []
+    for item in items:
+        if not isinstance(item, str):
+            return value
+        text = item.strip()
+        if text.startswith("["):
+            try:
+                parsed = json.loads(text)
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"not a JSON list of URLs: {exc}") from None
+            if not isinstance(parsed, list) or not all(isinstance(u, str) for u in parsed):
+                raise ValueError("a JSON value must be a list of URL strings")
+            urls.extend(u.strip() for u in parsed)
+        else:
+            urls.extend(part.strip() for part in text.split(","))
+    return tuple(url for url in urls if url)
+
+
+class _SingleMllmUrlEnv(PydanticBaseSettingsSource):
+    """`DUAL_AEB_GATEWAY_MLLM_URL`, the alias of `DUAL_AEB_GATEWAY_MLLM_URLS` (which wins
+    over it; both set to different values is refused as ambiguous)."""
+
+    def get_field_value(self, field: FieldInfo, field_name: str) -> tuple[Any, str, bool]:
+        return None, field_name, False
+
+    def __call__(self) -> dict[str, Any]:
+        env = {k.upper(): v for k, v in os.environ.items()
+               if k.upper().startswith(_ENV_PREFIX + "MLLM_URL")}
+        single, listed = env.get(_ENV_PREFIX + "MLLM_URL"), env.get(_ENV_PREFIX + "MLLM_URLS")
+        if single is None:
+            return {}
+        if listed is not None and parse_url_list(listed) != parse_url_list(single):
+            raise ValueError(f"{_ENV_PREFIX}MLLM_URLS and its alias {_ENV_PREFIX}MLLM_URL "
+                             "are both set, differently: set one")
+        return {"mllm_urls": single}
 
 
 class GatewaySettings(BaseSettings):
@@ -33,8 +94,11 @@ class GatewaySettings(BaseSettings):
 
     # upstreams
     rule_url: str = Field("http://127.0.0.1:8101", description="rule service base URL")
-    mllm_url: str | None = Field("http://127.0.0.1:8102",
-                                 description="MLLM service base URL; empty: rule path only")
+    mllm_urls: Annotated[tuple[str, ...], NoDecode] = Field(
+        ("http://127.0.0.1:8102",),
+        description="MLLM replicas' base URLs (flag repeated, or a comma-separated or JSON "
+        "list); each call goes to the healthy one with the fewest calls in flight; empty: "
+        "rule path only")
     rule_client: Literal["fast", "httpx"] = Field(
         "fast", description="fast: the minimal keep-alive HTTP/1.1 client (gateway.http11, "
         "about 1 ms cheaper per call here); httpx: httpx.AsyncClient (also https)")
@@ -95,9 +159,9 @@ class GatewaySettings(BaseSettings):
                                   "breaker")
     breaker_reset_s: float = Field(5.0, gt=0, description="[s] an open breaker waits this long "
                                    "before letting one probe through (half-open)")
-    mllm_max_inflight: int = Field(8, ge=1, description="MLLM calls in flight, all streams "
-                                   "together; beyond that no call is sent (mllm_saturated), "
-                                   "none is queued")
+    mllm_max_inflight: int = Field(8, ge=1, description="MLLM calls in flight per replica, "
+                                   "all streams together; with every healthy replica at it no "
+                                   "call is sent (mllm_saturated), none is queued")
     rule_max_connections: int = Field(32, ge=1, description="pooled connections to the rule "
                                       "service")
     max_streams: int = Field(64, ge=1, description="streams kept (least recently used "
@@ -122,6 +186,39 @@ class GatewaySettings(BaseSettings):
     log_level: Literal["debug", "info", "warning", "error"] = Field(
         "warning", description="uvicorn's log level")
 
+    def __init__(self, **values: Any) -> None:
+        if MLLM_URL_ALIAS in values:  # the alias of one replica's days
+            if "mllm_urls" in values:
+                raise TypeError("give mllm_urls or its alias mllm_url, not both")
+            values["mllm_urls"] = values.pop(MLLM_URL_ALIAS)
+        super().__init__(**values)
+
+    @classmethod
+    def settings_customise_sources(cls, settings_cls: type[BaseSettings],
+                                   init_settings: PydanticBaseSettingsSource,
+                                   env_settings: PydanticBaseSettingsSource,
+                                   dotenv_settings: PydanticBaseSettingsSource,
+                                   file_secret_settings: PydanticBaseSettingsSource,
+                                   ) -> tuple[PydanticBaseSettingsSource, ...]:
+        return (init_settings, env_settings, _SingleMllmUrlEnv(settings_cls), dotenv_settings,
+                file_secret_settings)
+
+    @field_validator("mllm_urls", mode="before")
+    @classmethod
+    def _url_list(cls, value: object) -> object:
+        return parse_url_list(value)
+
+    @field_validator("mllm_urls")
+    @classmethod
+    def _urls_valid(cls, urls: tuple[str, ...]) -> tuple[str, ...]:
+        out = tuple(url.rstrip("/") for url in urls)
+        for url in out:
+            if not url.startswith(("http://", "https://")) or not url.split("://", 1)[1]:
+                raise ValueError(f"{url!r} is not an http:// or https:// base URL")
+        if len(set(out)) != len(out):
+            raise ValueError(f"a replica is listed twice: {list(out)}")
+        return out
+
     @model_validator(mode="after")
     def _coherent(self) -> GatewaySettings:
         if self.margin_ms >= self.budget_ms:
@@ -133,7 +230,7 @@ class GatewaySettings(BaseSettings):
             raise ValueError(problem)
         return self
 
-    @field_validator("mllm_url", "log_path", mode="before")
+    @field_validator("log_path", mode="before")
     @classmethod
     def _empty_is_none(cls, value: object) -> object:
         return None if value == "" else value

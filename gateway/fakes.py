@@ -22,6 +22,7 @@ from prometheus_client import CollectorRegistry
 
 from proto import Action, Answers, InferRequest, InferResponse, InferTimings, Limits
 from services.common import install_common, parse_body
+from services.common.metrics import add_process_metrics
 
 __all__ = ["fake_mllm_app"]
 
@@ -34,7 +35,7 @@ def fake_mllm_app(*, behaviour: str = "healthy", delay_s: float = 0.0,
                               "brake_probability": brake_probability}
     calls: Counter[str] = Counter()
     app = FastAPI(title="fake MLLM")
-    install_common(app, registry=CollectorRegistry(), ready=lambda: True)
+    install_common(app, registry=add_process_metrics(CollectorRegistry()), ready=lambda: True)
 
     @app.post("/v1/infer")
     async def infer(request: Request) -> Response:

@@ -1,19 +1,29 @@
-"""The gateway's Prometheus metrics, on a registry of its own (one per app).
+"""The gateway's Prometheus metrics, on a registry of its own (one per app), with the
+process's CPU, memory and file descriptors (`process_*`) and the Python build (`python_info`).
 
 The labelled children the request path counts on are looked up once and kept
 (`decision`, `fallback`, `rule_call`): `Counter.labels()` costs a lock and a few checks per
-call, several per request.
+call, several per request. Per-replica metrics carry `upstream`, the replica's name
+(`mllm-0`, `mllm-1`, ... in the order of `mllm_urls`); `dual_aeb_gateway_mllm_replica_info`
+maps each name to its URL.
 """
 
 from __future__ import annotations
 
-from typing import Any
+import math
+from typing import TYPE_CHECKING, Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 from proto import FallbackReason
+from services.common.metrics import add_process_metrics
 
-__all__ = ["WAIT_OUTCOMES", "GatewayMetrics"]
+if TYPE_CHECKING:
+    from .replicas import Replica
+
+__all__ = ["REPLICA_OUTCOMES", "WAIT_OUTCOMES", "GatewayMetrics"]
+
+REPLICA_OUTCOMES = ("ok", "timeout", "error", "unavailable")
 
 WAIT_OUTCOMES = ("answered", "failed", "late", "skipped")
 # [s] from a fast GPU's tens of milliseconds to the paper's Jetson Orin (3.87 s)
@@ -26,7 +36,7 @@ LATENCY_BUCKETS = (0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02
 
 class GatewayMetrics:
     def __init__(self, registry: CollectorRegistry | None = None) -> None:
-        self.registry = registry or CollectorRegistry()
+        self.registry = add_process_metrics(registry or CollectorRegistry())
         r = self.registry
         self.latency = Histogram("dual_aeb_gateway_request_seconds",
                                  "time from receiving a /v1/decide request to its answer",
@@ -37,9 +47,13 @@ class GatewayMetrics:
         self.fallbacks = Counter("dual_aeb_gateway_fallbacks_total",
                                  "decisions that fell back, by reason", ["reason"], registry=r)
         self.mllm_calls = Counter("dual_aeb_gateway_mllm_calls_total",
-                                  "MLLM calls by outcome (ok, timeout, error, unavailable) and "
-                                  "calls not made (breaker_open, saturated)", ["outcome"],
-                                  registry=r)
+                                  "MLLM calls by outcome (ok, timeout, error, unavailable), all "
+                                  "replicas together, and calls not made (breaker_open: no "
+                                  "replica available; saturated: the healthy ones full)",
+                                  ["outcome"], registry=r)
+        self.replica_calls = Counter("dual_aeb_gateway_mllm_replica_calls_total",
+                                     "MLLM calls by replica and outcome (ok, timeout, error, "
+                                     "unavailable)", ["upstream", "outcome"], registry=r)
         self.mllm_waits = Counter("dual_aeb_gateway_mllm_waits_total",
                                   "requests with a running MLLM call to wait for, by what came "
                                   "of it: answered, failed, late (waited to the deadline) or "
@@ -47,10 +61,18 @@ class GatewayMetrics:
                                   registry=r)
         self.mllm_call_latency = Histogram("dual_aeb_gateway_mllm_call_seconds",
                                            "time from sending an MLLM call to its answer "
-                                           "(answered calls)", buckets=MLLM_BUCKETS, registry=r)
+                                           "(answered calls), by replica", ["upstream"],
+                                           buckets=MLLM_BUCKETS, registry=r)
         self.mllm_latency_estimate = Gauge("dual_aeb_gateway_mllm_latency_estimate_seconds",
-                                           "the latency the gateway expects of an MLLM call "
-                                           "(NaN before any call ended)", registry=r)
+                                           "the latency the gateway expects of a replica's "
+                                           "MLLM call (NaN before any call ended)",
+                                           ["upstream"], registry=r)
+        self.replica_inflight = Gauge("dual_aeb_gateway_mllm_replica_inflight",
+                                      "MLLM calls in flight, by replica", ["upstream"],
+                                      registry=r)
+        self.replica_info = Gauge("dual_aeb_gateway_mllm_replica_info",
+                                  "1 for each MLLM replica: its name and base URL",
+                                  ["upstream", "url"], registry=r)
         self.rule_calls = Counter("dual_aeb_gateway_rule_calls_total",
                                   "rule-service calls by outcome (ok, timeout, error, "
                                   "unavailable, breaker_open, no_time)", ["outcome"], registry=r)
@@ -64,8 +86,8 @@ class GatewayMetrics:
                              "circuit breaker state: 0 closed, 1 half-open, 2 open",
                              ["upstream"], registry=r)
         self.streams = Gauge("dual_aeb_gateway_streams", "streams held", registry=r)
-        self.mllm_inflight = Gauge("dual_aeb_gateway_mllm_inflight", "MLLM calls in flight",
-                                   registry=r)
+        self.mllm_inflight = Gauge("dual_aeb_gateway_mllm_inflight",
+                                   "MLLM calls in flight, all replicas together", registry=r)
         for outcome in ("ok", "timeout", "error", "unavailable", "breaker_open", "saturated"):
             self.mllm_calls.labels(outcome)
         for outcome in WAIT_OUTCOMES:
@@ -90,7 +112,25 @@ class GatewayMetrics:
     def mllm_wait(self, outcome: str) -> Any:
         return self._child(self.mllm_waits, outcome)
 
-    def _child(self, metric: Counter, *labels: str) -> Any:
+    def replica_call(self, replica: str, outcome: str) -> Any:
+        return self._child(self.replica_calls, replica, outcome)
+
+    def mllm_call_seconds(self, replica: str) -> Any:
+        return self._child(self.mllm_call_latency, replica)
+
+    def watch_replica(self, replica: Replica) -> None:
+        """The replica's gauges (breaker state, latency estimate, calls in flight), read from
+        it when scraped, its info line, and its call counters at 0."""
+        name = replica.name
+        self.breaker.labels(name).set_function(lambda: int(replica.breaker.state))
+        self.mllm_latency_estimate.labels(name).set_function(
+            lambda: math.nan if (t := replica.latency.typical()) is None else t)
+        self.replica_inflight.labels(name).set_function(lambda: replica.inflight)
+        self.replica_info.labels(name, replica.url or "").set(1)
+        for outcome in REPLICA_OUTCOMES:
+            self.replica_call(name, outcome)
+
+    def _child(self, metric: Counter | Histogram, *labels: str) -> Any:
         key = (id(metric), *labels)
         child = self._children.get(key)
         if child is None:

@@ -13,15 +13,17 @@ One request, against its deadline `received_at + budget_ms - margin_ms`:
    normal, or when `mllm_interval_s` (stream clock) has passed since the stream's last call,
    and only once the stream has a frame. If the stream's one call is in flight, the request
    joins that one, unless the stream holds a fresh verdict (then that verdict applies at
-   once); else a call goes out unless the breaker is open (`mllm_unavailable`) or
-   `mllm_max_inflight` calls are out (`mllm_saturated`): no wait, no queue.
+   once); else a call goes out to the MLLM replica with the fewest calls in flight among those
+   whose breaker is closed (or half-open, for its probe) and that hold fewer than
+   `mllm_max_inflight` calls (`gateway.replicas`); with none, no call: `mllm_saturated` if a
+   healthy replica was full, else `mllm_unavailable`. No wait, no queue.
 3. The request waits for its call only if the call can plausibly answer before the deadline
-   (`gateway.latency`: the MLLM's recently measured latency, the call's age, the oldest call
-   still out), and then at most until the deadline. An answer in time decides (source mllm);
-   otherwise the answer leaves with `mllm_pending` (the call goes on to its own
-   `mllm_deadline_ms`, and its verdict is kept for the stream's later requests while fresh:
-   source mllm_cached), or with the failure that ended the call (`mllm_timeout`,
-   `mllm_error`, `mllm_unavailable`).
+   (`gateway.latency`: the recently measured latency of the call's replica, the call's age,
+   the oldest call still out on that replica), and then at most until the deadline. An
+   answer in time decides (source mllm); otherwise the answer leaves with `mllm_pending`
+   (the call goes on to its own `mllm_deadline_ms`, and its verdict is kept for the
+   stream's later requests while fresh: source mllm_cached), or with the failure that ended
+   the call (`mllm_timeout`, `mllm_error`, `mllm_unavailable`).
 4. `gateway.arbitration.arbitrate`, then the decision is logged and counted, then answered.
 
 Time: `clock` (default `time.perf_counter`) stamps receipts and deadlines and drives the stream
@@ -39,10 +41,9 @@ import asyncio
 import functools
 import hashlib
 import logging
-import math
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
@@ -67,6 +68,7 @@ from .config import GatewaySettings
 from .decision_log import DecisionLog
 from .latency import LatencyEstimate, expected_in
 from .metrics import GatewayMetrics
+from .replicas import Replica, ReplicaSet, replica_name
 from .streams import CachedVerdict, StreamState, StreamTable
 
 __all__ = ["DecideService", "MllmOutcome", "input_digest"]
@@ -99,6 +101,7 @@ class MllmOutcome:
     verdict: CachedVerdict | None
     episode: int
     detail: str = ""
+    replica: str | None = None  # the replica that took the call
 
 
 @dataclass(slots=True)
@@ -108,13 +111,19 @@ class _MllmPath:
     call: str = "not_due"  # what this request did: not_due, no_frame, off, sent, joined, ...
     wait: str | None = None  # for a running call: answered, failed, late, skipped
     waited_ms: float | None = None
+    replica: str | None = None  # where the call this request sent or joined went
+    verdict_replica: str | None = None  # the replica whose verdict `verdict` is
 
 
 class DecideService:
-    """The gateway's core; owns the streams, breakers and background MLLM calls."""
+    """The gateway's core; owns the streams, breakers, MLLM replicas and background calls.
+
+    `mllm`: one MLLM client, a sequence of them (one per replica, named `mllm-0`, `mllm-1`,
+    ... in that order), or None (or empty) for the rule path only."""
 
     def __init__(self, settings: GatewaySettings, *, rule: RuleClient,
-                 local_rule: LocalRuleClient, mllm: MllmClient | None,
+                 local_rule: LocalRuleClient,
+                 mllm: MllmClient | Sequence[MllmClient] | None,
                  log: DecisionLog | None = None, metrics: GatewayMetrics | None = None,
                  clock: Callable[[], float] = time.perf_counter) -> None:
         self.settings = settings
@@ -122,7 +131,6 @@ class DecideService:
         self._rule = rule
         self._rule_overlaps = getattr(rule, "overlaps", False) is True
         self._local = local_rule
-        self._mllm = mllm
         self._log = log
         self._clock = clock
         self._arbitration = settings.arbitration
@@ -132,21 +140,26 @@ class DecideService:
                                    spacing_s=settings.window_spacing_s, clock=clock)
         self.rule_breaker = CircuitBreaker(failures=settings.breaker_failures,
                                            reset_s=settings.breaker_reset_s, clock=clock)
-        self.mllm_breaker = CircuitBreaker(failures=settings.breaker_failures,
-                                           reset_s=settings.breaker_reset_s, clock=clock)
-        # the MLLM calls out (<= mllm_max_inflight) and when each was sent (clock)
-        self._inflight: dict[asyncio.Task[MllmOutcome], float] = {}
-        self.mllm_latency = LatencyEstimate(window=settings.mllm_latency_window,
-                                            quantile=settings.mllm_latency_quantile)
+        clients = list(mllm) if isinstance(mllm, (list, tuple)) else [] if mllm is None \
+            else [mllm]
+        self.replicas = ReplicaSet([
+            Replica(replica_name(i), client,
+                    CircuitBreaker(failures=settings.breaker_failures,
+                                   reset_s=settings.breaker_reset_s, clock=clock),
+                    LatencyEstimate(window=settings.mllm_latency_window,
+                                    quantile=settings.mllm_latency_quantile),
+                    url=getattr(client, "base_url", None))
+            for i, client in enumerate(clients)], max_inflight=settings.mllm_max_inflight)
+        # the MLLM calls out, each with the replica it went to (and in its `out`)
+        self._calls: dict[asyncio.Task[MllmOutcome], Replica] = {}
         self._hasher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="input-digest")
         # gauges read at scrape time: nothing to set per request
         m = self.metrics
         m.breaker.labels("rule").set_function(lambda: int(self.rule_breaker.state))
-        m.breaker.labels("mllm").set_function(lambda: int(self.mllm_breaker.state))
         m.streams.set_function(lambda: len(self.streams))
-        m.mllm_inflight.set_function(lambda: sum(not t.done() for t in self._inflight))
-        m.mllm_latency_estimate.set_function(
-            lambda: math.nan if (t := self.mllm_latency.typical()) is None else t)
+        m.mllm_inflight.set_function(lambda: sum(not t.done() for t in self._calls))
+        for replica in self.replicas:
+            m.watch_replica(replica)
 
     # -- the request path ------------------------------------------------------------------
 
@@ -252,7 +265,7 @@ class DecideService:
         `rule`, the request's rule decision). A client that pays to make frames (the
         simulator renders them) may send only these: the windows are those it would get
         sending a frame every time."""
-        if self._mllm is None:
+        if not self.replicas:
             return False
         state = self.streams.peek(request.stream_id)
         if state is None or (state.last_timestamp is not None
@@ -271,7 +284,7 @@ class DecideService:
                          deadline: float) -> _MllmPath:
         path = _MllmPath()
         task: asyncio.Task[MllmOutcome] | None = None
-        if self._mllm is None:
+        if not self.replicas:
             path.call = "off"
         elif not self._wanted(state, request.timestamp, rule):
             path.call = "not_due"
@@ -280,22 +293,26 @@ class DecideService:
                 path.call = "in_flight"  # the fresh verdict stands while the next is computed
             else:
                 task, path.call = state.inflight, "joined"
+                joined = self._calls.get(task)
+                path.replica = joined.name if joined is not None else None
         elif (window := state.window()) is None:
             path.call = "no_frame"
-        elif not self.mllm_breaker.allow():
-            path.call, path.fallback = "breaker_open", FallbackReason.MLLM_UNAVAILABLE
-            self.metrics.mllm_call("breaker_open").inc()
-        elif len(self._inflight) >= self.settings.mllm_max_inflight:
-            self.mllm_breaker.release()
-            path.call, path.fallback = "saturated", FallbackReason.MLLM_SATURATED
-            self.metrics.mllm_call("saturated").inc()
         else:
-            try:
-                task, path.call = self._launch(state, request, rule, *window), "sent"
-            except ValidationError:  # e.g. a prompt over the MLLM's caps: our fault, no call
-                self.mllm_breaker.release()
-                path.call, path.fallback = "invalid_request", FallbackReason.MLLM_ERROR
-                self.metrics.mllm_call("error").inc()
+            replica, refusal = self.replicas.choose()
+            if replica is None:
+                if refusal == "saturated":
+                    path.call, path.fallback = "saturated", FallbackReason.MLLM_SATURATED
+                else:
+                    path.call, path.fallback = "breaker_open", FallbackReason.MLLM_UNAVAILABLE
+                self.metrics.mllm_call(path.call).inc()
+            else:
+                try:
+                    task = self._launch(replica, state, request, rule, *window)
+                    path.call, path.replica = "sent", replica.name
+                except ValidationError:  # e.g. a prompt over the MLLM's caps: ours, no call
+                    replica.breaker.release()
+                    path.call, path.fallback = "invalid_request", FallbackReason.MLLM_ERROR
+                    self.metrics.mllm_call("error").inc()
 
         if task is not None:
             await self._await_call(task, deadline, path)
@@ -307,6 +324,7 @@ class DecideService:
                     path.verdict = Verdict(fresh.response, request.timestamp - fresh.window_end,
                                            cached=False, judged_action=fresh.judged_action,
                                            judged_agent_id=fresh.judged_agent_id)
+                    path.verdict_replica = fresh.replica
                     return path
                 if outcome.kind != "ok":
                     path.fallback = _FALLBACK[outcome.kind]
@@ -315,14 +333,18 @@ class DecideService:
             path.verdict = Verdict(cached.response, request.timestamp - cached.window_end,
                                    cached=True, judged_action=cached.judged_action,
                                    judged_agent_id=cached.judged_agent_id)
+            path.verdict_replica = cached.replica
         return path
 
     def expected_in(self, task: asyncio.Task[MllmOutcome]) -> float:
         """[s] from now until the running call `task` is expected to answer
-        (`gateway.latency.expected_in`)."""
+        (`gateway.latency.expected_in`, on the measurements of the call's replica)."""
+        replica = self._calls.get(task)
+        if replica is None:  # ended: its answer is in
+            return 0.0
         now = self._clock()
-        oldest = min((sent for t, sent in self._inflight.items() if not t.done()), default=now)
-        return expected_in(self.mllm_latency.typical(), age_s=now - self._inflight.get(task, now),
+        oldest = min((sent for t, sent in replica.out.items() if not t.done()), default=now)
+        return expected_in(replica.latency.typical(), age_s=now - replica.out.get(task, now),
                            oldest_out_s=now - oldest)
 
     async def _await_call(self, task: asyncio.Task[MllmOutcome], deadline: float,
@@ -343,58 +365,65 @@ class DecideService:
 
     # -- the background MLLM call ----------------------------------------------------------
 
-    def _launch(self, state: StreamState, request: DecideRequest, rule: RuleDecision,
-                frames: list[str], window_end: float) -> asyncio.Task[MllmOutcome]:
+    def _launch(self, replica: Replica, state: StreamState, request: DecideRequest,
+                rule: RuleDecision, frames: list[str], window_end: float
+                ) -> asyncio.Task[MllmOutcome]:
         state.last_call = request.timestamp
         infer = InferRequest(stream_id=request.stream_id, frames=frames,
                              aeb_prompt=rule.aeb_prompt, mode=self.settings.mllm_mode,
                              deadline_ms=self.settings.mllm_deadline_ms)
         sent_at = self._clock()
-        task = asyncio.create_task(self._call_mllm(state, infer, window_end,
+        task = asyncio.create_task(self._call_mllm(replica, state, infer, window_end,
                                                    Action(rule.action), rule.critical_agent_id,
                                                    state.episode, sent_at))
         state.inflight = task
-        self._inflight[task] = sent_at
+        self._calls[task] = replica
+        replica.sent(task, at=sent_at)
         task.add_done_callback(self._call_done)
         return task
 
     def _call_done(self, task: asyncio.Task[MllmOutcome]) -> None:
-        self._inflight.pop(task, None)
+        replica = self._calls.pop(task, None)
+        if replica is not None:
+            replica.ended(task)
 
-    async def _call_mllm(self, state: StreamState, infer: InferRequest, window_end: float,
-                         judged: Action, judged_agent: str | None,
+    async def _call_mllm(self, replica: Replica, state: StreamState, infer: InferRequest,
+                         window_end: float, judged: Action, judged_agent: str | None,
                          episode: int, sent_at: float) -> MllmOutcome:
-        assert self._mllm is not None
         limit_s = infer.deadline_ms / 1e3 + MLLM_CLIENT_SLACK_S if infer.deadline_ms else 60.0
+        m, name = self.metrics, replica.name
         try:
             async with asyncio.timeout(limit_s):
-                response = await self._mllm.infer(infer, timeout_s=limit_s)
+                response = await replica.client.infer(infer, timeout_s=limit_s)
         except asyncio.CancelledError:
-            self.mllm_breaker.release()
+            replica.breaker.release()
             raise
         except (UpstreamError, TimeoutError) as exc:
             kind = exc.kind if isinstance(exc, UpstreamError) else "timeout"
             if kind == "rejected":  # a 4xx: the MLLM is healthy, this input was not
-                self.mllm_breaker.record_success()
+                replica.breaker.record_success()
             else:
-                self.mllm_breaker.record_failure()
+                replica.breaker.record_failure()
             if kind == "timeout":  # it ran this long without an answer
-                self.mllm_latency.unanswered(self._clock() - sent_at)
-            self.metrics.mllm_call(kind).inc()
-            return MllmOutcome(kind, None, episode, str(exc))
+                replica.latency.unanswered(self._clock() - sent_at)
+            m.mllm_call(kind).inc()
+            m.replica_call(name, kind).inc()
+            return MllmOutcome(kind, None, episode, str(exc), name)
         except Exception as exc:  # a bug in a client must not kill the loop's task set
-            self.mllm_breaker.record_failure()
-            self.metrics.mllm_call("error").inc()
-            return MllmOutcome("error", None, episode, f"{type(exc).__name__}: {exc}")
+            replica.breaker.record_failure()
+            m.mllm_call("error").inc()
+            m.replica_call(name, "error").inc()
+            return MllmOutcome("error", None, episode, f"{type(exc).__name__}: {exc}", name)
         latency_s = self._clock() - sent_at
-        self.mllm_latency.answered(latency_s)
-        self.mllm_breaker.record_success()
-        self.metrics.mllm_call("ok").inc()
-        self.metrics.mllm_call_latency.observe(latency_s)
-        verdict = CachedVerdict(response, window_end, judged, judged_agent)
+        replica.latency.answered(latency_s)
+        replica.breaker.record_success()
+        m.mllm_call("ok").inc()
+        m.replica_call(name, "ok").inc()
+        m.mllm_call_seconds(name).observe(latency_s)
+        verdict = CachedVerdict(response, window_end, judged, judged_agent, name)
         if state.episode == episode:
             state.verdict = verdict
-        return MllmOutcome("ok", verdict, episode)
+        return MllmOutcome("ok", verdict, episode, replica=name)
 
     # -- bookkeeping -----------------------------------------------------------------------
 
@@ -416,8 +445,10 @@ class DecideService:
                 "action": mllm.action, "brake_probability": mllm.brake_probability,
                 "model": mllm.model, "age_s": response.mllm_age_s,
                 "cached": response.source == "mllm_cached",
-                "verdict_action": final.verdict_action, "basis": final.basis},
+                "verdict_action": final.verdict_action, "basis": final.basis,
+                "replica": path.verdict_replica},
             "mllm_call": path.call,
+            "mllm_replica": path.replica,
             "mllm_wait": path.wait,
             "action": response.action,
             "brake": response.brake,
@@ -449,8 +480,7 @@ class DecideService:
         the MLLM's, if its client can), so that the first requests and the first measured
         MLLM call do not pay for cold paths (failures here count for nothing)."""
         self._local.assess_now(scene)
-        if self._mllm is not None:
-            await self._mllm.warm_up()
+        await asyncio.gather(*(replica.client.warm_up() for replica in self.replicas))
         scene_json = scene.model_dump_json().encode()
         for _ in range(rule_calls):
             try:
@@ -459,14 +489,14 @@ class DecideService:
                 break
 
     async def aclose(self) -> None:
-        tasks = list(self._inflight)
+        tasks = list(self._calls)
         for task in tasks:
             task.cancel()
         if tasks:
             await asyncio.gather(*tasks, return_exceptions=True)
         await self._rule.aclose()
-        if self._mllm is not None:
-            await self._mllm.aclose()
+        for replica in self.replicas:
+            await replica.client.aclose()
         self._hasher.shutdown(wait=True)
         if self._log is not None:
             self._log.close()

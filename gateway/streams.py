@@ -29,6 +29,7 @@ class CachedVerdict:
     window_end: float  # [s] stream time of the newest frame the MLLM saw
     judged_action: Action  # the rule action in the prompt it answered
     judged_agent_id: str | None = None  # the rule's critical agent in that prompt
+    replica: str | None = None  # the MLLM replica that answered (gateway.replicas)
 
 
 @dataclass(eq=False, slots=True)

@@ -1,4 +1,6 @@
-"""The thin HTTP shell shared by the rule service, the MLLM service and the gateway.
+"""The thin HTTP shell shared by the rule service, the MLLM service and the gateway:
+error handlers, `/healthz`, `/readyz` (its body names the answering process's pid, so that
+the workers of one port can be told apart) and `/metrics`.
 
 Exceptions and their status codes, mapped in one place (`install_common`):
 
@@ -14,6 +16,7 @@ so that size caps and list caps apply before any work is done.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from typing import Any, TypeVar
 
@@ -92,9 +95,10 @@ def install_common(app: FastAPI, *, registry: CollectorRegistry,
 
     @app.get("/readyz")
     async def readyz() -> JSONResponse:
-        ok = ready()
+        ok = ready()  # the pid tells a service's worker processes apart
         return JSONResponse(status_code=200 if ok else 503,
-                            content={"status": "ready" if ok else "not ready"})
+                            content={"status": "ready" if ok else "not ready",
+                                     "pid": os.getpid()})
 
     @app.get("/metrics")
     async def metrics() -> Response:

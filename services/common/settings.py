@@ -1,7 +1,9 @@
 """Every settings field reachable from the command line, generated from the model.
 
 `add_model_arguments(parser, Settings)` adds `--field-name` for each scalar field (and for
-the fields of nested models, without a prefix); `settings_from_args(Settings, args)` builds
+the fields of nested models, without a prefix), a repeatable one for a list or tuple field
+(`--mllm-urls A --mllm-urls B`), and any extra option strings named in `aliases`
+(`{"mllm_urls": ["--mllm-url"]}`); `settings_from_args(Settings, args)` builds
 the settings from the flags that were given, leaving the rest to the environment and the
 defaults (pydantic-settings' own precedence: init values > environment > defaults).
 """
@@ -11,6 +13,7 @@ from __future__ import annotations
 import argparse
 import types
 import typing
+from collections.abc import Mapping, Sequence
 from enum import Enum
 from typing import Any, Literal, TypeVar
 
@@ -48,23 +51,34 @@ def _parse_bool(text: str) -> bool:
     raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
 
 
+def _is_sequence(annotation: Any) -> bool:
+    return typing.get_origin(annotation) in (list, tuple)
+
+
 def _is_model(annotation: Any) -> bool:
     return isinstance(annotation, type) and issubclass(annotation, BaseModel)
 
 
 def add_model_arguments(parser: argparse.ArgumentParser, model: type[BaseModel],
-                        skip: frozenset[str] = frozenset()) -> None:
+                        skip: frozenset[str] = frozenset(),
+                        aliases: Mapping[str, Sequence[str]] | None = None) -> None:
+    aliases = aliases or {}
     for name, field in model.model_fields.items():
         if name in skip:
             continue
         if _is_model(field.annotation):
-            add_model_arguments(parser, field.annotation, skip)
+            add_model_arguments(parser, field.annotation, skip, aliases)
             continue
-        kind, choices = _scalar_type(field.annotation)
+        many = _is_sequence(field.annotation)
+        kind, choices = (str, None) if many else _scalar_type(field.annotation)
         default = field.get_default(call_default_factory=True)
+        if many:
+            default = ",".join(map(str, default)) or "none"
         help_text = f"{field.description or ''} (default: {default})".strip()
-        parser.add_argument(f"--{name.replace('_', '-')}", dest=name, type=kind, choices=choices,
-                            default=None, help=help_text)
+        parser.add_argument(f"--{name.replace('_', '-')}", *aliases.get(name, ()), dest=name,
+                            type=kind, choices=choices, default=None,
+                            action="append" if many else "store",
+                            help=help_text + ("; repeat the flag for more" if many else ""))
 
 
 def _overrides(model: type[BaseModel], args: argparse.Namespace) -> dict[str, Any]:

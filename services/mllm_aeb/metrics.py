@@ -1,8 +1,11 @@
-"""Prometheus metrics of the MLLM service, on a registry of its own (one per app)."""
+"""Prometheus metrics of the MLLM service, on a registry of its own (one per app), with the
+process's CPU and memory (`services.common.metrics.add_process_metrics`)."""
 
 from __future__ import annotations
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+
+from services.common.metrics import add_process_metrics
 
 __all__ = ["MLLMMetrics", "Outcome"]
 
@@ -13,7 +16,8 @@ _LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 
 
 class MLLMMetrics:
     def __init__(self, registry: CollectorRegistry | None = None) -> None:
-        self.registry = registry if registry is not None else CollectorRegistry()
+        self.registry = add_process_metrics(registry if registry is not None
+                                            else CollectorRegistry())
         self.queue_seconds = Histogram(
             "dual_aeb_mllm_queue_seconds", "time from receipt to the start of the batch's "
             "compute", ["mode"], buckets=_LATENCY_BUCKETS, registry=self.registry)

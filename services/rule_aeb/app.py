@@ -15,6 +15,7 @@ from prometheus_client import CollectorRegistry, Counter, Histogram
 from proto import Action, Agent, Ego, PlanPoint, PredictedPose, RuleDecision, Scene
 from proto.scene import agent_numbers
 from services.common import install_common, parse_body
+from services.common.metrics import add_process_metrics
 from services.common.openapi import body_schema
 
 from .decide import assess
@@ -37,7 +38,7 @@ def _warm_up(settings: RuleServiceSettings) -> None:
 
 def create_app(settings: RuleServiceSettings | None = None) -> FastAPI:
     settings = settings or RuleServiceSettings()
-    registry = CollectorRegistry()
+    registry = add_process_metrics(CollectorRegistry())  # and the process's CPU and memory
     compute = Histogram("dual_aeb_rule_compute_seconds", "Rule core time per assessment",
                         buckets=_LATENCY_BUCKETS, registry=registry)
     request_time = Histogram("dual_aeb_rule_request_seconds",

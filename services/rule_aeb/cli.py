@@ -1,13 +1,30 @@
-"""Serve the rule-based AEB: `dual-aeb serve rule --host H --port P [--ttc-threshold S ...]`."""
+"""Serve the rule-based AEB: `dual-aeb serve rule --host H --port P [--workers N] [--ttc-threshold
+S ...]`.
+
+With `--workers N` (default 1) uvicorn starts N worker processes on the one port, sharing its
+listening socket, each accepting connections as it is free, under a supervisor that restarts
+a worker that dies; the settings go to the workers as JSON in `WORKER_SETTINGS_ENV`. One
+assessment runs on its worker's event loop (a fraction of a millisecond), so a worker uses
+at most one core and N workers serve N cores. With one worker the app runs in this process.
+"""
 
 from __future__ import annotations
 
 import argparse
 import gc
+import os
+from typing import TYPE_CHECKING
 
 from services.common.settings import add_model_arguments, settings_from_args
 
 from .settings import RuleServiceSettings
+
+if TYPE_CHECKING:
+    from fastapi import FastAPI
+
+__all__ = ["WORKER_SETTINGS_ENV", "add_arguments", "run", "worker_app"]
+
+WORKER_SETTINGS_ENV = "_DUAL_AEB_RULE_WORKER_SETTINGS"  # the parent's settings, as JSON
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -17,14 +34,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import uvicorn
 
+    settings = settings_from_args(RuleServiceSettings, args)
+    serve = {"host": settings.host, "port": settings.port, "log_level": settings.log_level,
+             "access_log": False}
+    if settings.workers > 1:
+        os.environ[WORKER_SETTINGS_ENV] = settings.model_dump_json()
+        uvicorn.run(f"{__name__}:worker_app", factory=True, workers=settings.workers, **serve)
+        return 0
     from .app import create_app
 
-    settings = settings_from_args(RuleServiceSettings, args)
     app = create_app(settings)
+    _freeze()
+    uvicorn.run(app, **serve)
+    return 0
+
+
+def worker_app() -> FastAPI:
+    """One worker's app (uvicorn's factory, called in the worker): the parent's settings."""
+    from .app import create_app
+
+    app = create_app(RuleServiceSettings.model_validate_json(os.environ[WORKER_SETTINGS_ENV]))
+    _freeze()
+    return app
+
+
+def _freeze() -> None:
     # everything built so far lives as long as the process: out of the collector's way, a
     # collection during a request walks only that request's objects (p99 at 200 agents
     # went from ~35 ms to ~6 ms)
     gc.freeze()
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level,
-                access_log=False)
-    return 0

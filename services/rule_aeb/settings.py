@@ -26,5 +26,9 @@ class RuleServiceSettings(BaseSettings):
                                 description="[bytes] larger bodies get 413 (the largest scene "
                                 "the caps admit, 256 agents x 64 predicted poses, is ~1.4 MB)")
     log_level: str = Field("warning", description="uvicorn log level")
+    workers: int = Field(1, ge=1, le=64,
+                         description="worker processes serving the one port (uvicorn's "
+                         "workers, sharing its listening socket): the core runs on each "
+                         "worker's event loop, so one worker uses at most one core")
     limits: Limits = Field(default_factory=Limits)
     core: RuleConfig = Field(default_factory=RuleConfig)

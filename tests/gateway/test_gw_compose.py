@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import re
 import shutil
 import subprocess
 import tomllib
@@ -15,6 +17,13 @@ from gateway.config import GatewaySettings
 
 COMPOSE = REPO / "docker-compose.yml"
 PORTS = {"gateway": 8100, "rule": 8101, "mllm": 8102}
+REPLICAS = {"mllm-2": 8103, "mllm-3": 8104}  # the `replicas` profile, host port each
+THREE = "http://mllm:8102,http://mllm-2:8102,http://mllm-3:8102"
+
+
+def interpolated(value: object) -> str:
+    """A compose value with `${VAR:-default}` read as compose does with VAR unset."""
+    return re.sub(r"\$\{[A-Z0-9_]+:-([^}]*)\}", r"\1", str(value))
 
 
 @pytest.fixture(scope="module")
@@ -67,32 +76,62 @@ def test_configuration_by_environment_is_valid(services: dict,
                                                monkeypatch: pytest.MonkeyPatch) -> None:
     env = services["gateway"]["environment"]
     assert env["DUAL_AEB_GATEWAY_RULE_URL"] == "http://rule:8101"
-    assert env["DUAL_AEB_GATEWAY_MLLM_URL"] == "http://mllm:8102"
+    assert interpolated(env["DUAL_AEB_GATEWAY_MLLM_URLS"]) == "http://mllm:8102"
     assert services["gateway"]["depends_on"]["rule"]["condition"] == "service_healthy"
     for key, value in env.items():
-        monkeypatch.setenv(key, str(value).replace("${DUAL_AEB_GATEWAY_BUDGET_MS:-50}", "50")
-                           .replace("${DUAL_AEB_GATEWAY_HARD_BRAKE_FLOOR_S:-2.0}", "2.0"))
+        monkeypatch.setenv(key, interpolated(value))
     settings = GatewaySettings()  # every variable names a field, every value parses
     assert (settings.host, settings.port, settings.rule_url) == ("0.0.0.0", 8100,
                                                                  "http://rule:8101")
+    assert settings.mllm_urls == ("http://mllm:8102",)
+    monkeypatch.setenv("DUAL_AEB_GATEWAY_MLLM_URLS", THREE)  # the replicas profile's value
+    assert len(GatewaySettings().mllm_urls) == 3
     for name, module, cls in (("rule", "services.rule_aeb.settings", "RuleServiceSettings"),
                               ("mllm", "services.mllm_aeb.config", "MLLMSettings")):
         settings_cls = getattr(pytest.importorskip(module), cls)
         for key, value in services[name]["environment"].items():
-            monkeypatch.setenv(key, str(value))
+            monkeypatch.setenv(key, interpolated(value))
         loaded = settings_cls()
         assert (loaded.host, loaded.port) == ("0.0.0.0", PORTS[name])
+        if name == "rule":
+            assert loaded.workers == 1  # DUAL_AEB_RULE_WORKERS unset
+
+
+def test_named_mllm_replicas_under_a_profile(services: dict) -> None:
+    """mllm-2 and mllm-3: the `mllm` image and configuration, each its own host port, under
+    the `replicas` profile, started once `mllm` (which builds the shared cache) is healthy."""
+    mllm = services["mllm"]
+    for name, host_port in REPLICAS.items():
+        replica = services[name]
+        assert replica["profiles"] == ["replicas"], name
+        for key in ("build", "image", "environment", "volumes", "healthcheck", "restart"):
+            assert replica[key] == mllm[key], (name, key)
+        assert [str(p).rsplit(":", 2)[-2:] for p in replica["ports"]] == [[str(host_port),
+                                                                           "8102"]]
+        assert replica["depends_on"]["mllm"]["condition"] == "service_healthy"
+    assert "replicas" not in str(services["gateway"].get("profiles", ""))
 
 
 @pytest.mark.skipif(shutil.which("docker-compose") is None,
                     reason="Debian's docker-compose (v1) is not installed")
 def test_docker_compose_config_validates() -> None:
-    for extra in ([], ["--profile", "jetson"]):
+    env = {k: v for k, v in os.environ.items() if not k.startswith("DUAL_AEB_")}
+    for extra, urls in (([], None), (["--profile", "jetson"], None),
+                        (["--profile", "replicas"], THREE)):
         done = subprocess.run(["docker-compose", "-f", str(COMPOSE), *extra, "config"],
-                              capture_output=True, text=True, timeout=60, cwd=REPO)
+                              capture_output=True, text=True, timeout=60, cwd=REPO,
+                              env=env if urls is None else {**env,
+                                                            "DUAL_AEB_GATEWAY_MLLM_URLS": urls})
         assert done.returncode == 0, done.stderr
         normalised = yaml.safe_load(done.stdout)["services"]
         assert {n for n, s in normalised.items() if "healthcheck" in s} >= set(PORTS)
+        gateway_urls = normalised["gateway"]["environment"]["DUAL_AEB_GATEWAY_MLLM_URLS"]
+        assert gateway_urls == (urls or "http://mllm:8102")
+        if urls:
+            assert set(REPLICAS) <= set(normalised)
+            published = {str(p.get("published")) if isinstance(p, dict) else str(p)
+                         for name in ("mllm", *REPLICAS) for p in normalised[name]["ports"]}
+            assert len(published) == 3  # one host port each
 
 
 def test_dockerfiles_exist_for_every_image() -> None:

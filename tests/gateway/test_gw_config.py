@@ -25,7 +25,7 @@ def test_flags_win_over_environment(monkeypatch: pytest.MonkeyPatch) -> None:
                      "--mllm-url", "")
     assert settings.budget_ms == 30 and settings.mllm_interval_s == 5
     assert settings.allow_deescalation is False and settings.mllm_mode == "signal"
-    assert settings.mllm_url is None
+    assert settings.mllm_urls == ()
     assert settings.arbitration.allow_deescalation is False
 
 
@@ -60,3 +60,60 @@ def test_the_brake_threshold_is_one_setting(monkeypatch: pytest.MonkeyPatch) -> 
     monkeypatch.setenv("DUAL_AEB_GATEWAY_BRAKE_THRESHOLD", "0.6")
     assert parse().arbitration.brake_threshold == 0.6
     assert parse("--brake-threshold", "0.7").arbitration.brake_threshold == 0.7
+
+
+TWO = ("http://127.0.0.1:8102", "http://127.0.0.1:8103")
+
+
+@pytest.fixture
+def no_url_env(monkeypatch: pytest.MonkeyPatch) -> pytest.MonkeyPatch:
+    for name in ("DUAL_AEB_GATEWAY_MLLM_URLS", "DUAL_AEB_GATEWAY_MLLM_URL"):
+        monkeypatch.delenv(name, raising=False)
+    return monkeypatch
+
+
+def test_mllm_replicas_from_flags(no_url_env: pytest.MonkeyPatch) -> None:
+    assert parse().mllm_urls == ("http://127.0.0.1:8102",)  # the default: one replica
+    assert parse("--mllm-url", TWO[0], "--mllm-url", TWO[1]).mllm_urls == TWO
+    assert parse("--mllm-urls", TWO[0], "--mllm-url", TWO[1] + "/").mllm_urls == TWO
+    assert parse("--mllm-url", ",".join(TWO)).mllm_urls == TWO
+    assert parse("--mllm-url", "").mllm_urls == ()  # `dual-aeb up --no-mllm`
+    no_url_env.setenv("DUAL_AEB_GATEWAY_MLLM_URLS", ",".join(TWO))
+    assert parse("--mllm-url", TWO[1]).mllm_urls == TWO[1:]  # flags win over the environment
+
+
+@pytest.mark.parametrize("name", ["DUAL_AEB_GATEWAY_MLLM_URLS", "DUAL_AEB_GATEWAY_MLLM_URL"])
+@pytest.mark.parametrize(("value", "urls"), [
+    (TWO[0], TWO[:1]),
+    (f"{TWO[0]}, {TWO[1]}", TWO),
+    (f'["{TWO[0]}", "{TWO[1]}"]', TWO),
+    ("", ()),
+])
+def test_mllm_replicas_from_the_environment(no_url_env: pytest.MonkeyPatch, name: str,
+                                            value: str, urls: tuple[str, ...]) -> None:
+    no_url_env.setenv(name, value)
+    assert GatewaySettings().mllm_urls == urls
+
+
+def test_the_old_single_url_forms_still_work(no_url_env: pytest.MonkeyPatch) -> None:
+    assert GatewaySettings(mllm_url=TWO[0]).mllm_urls == TWO[:1]
+    assert GatewaySettings(mllm_url=None).mllm_urls == ()
+    assert GatewaySettings(mllm_url="").mllm_urls == ()
+    assert GatewaySettings(mllm_urls=list(TWO)).mllm_urls == TWO
+    with pytest.raises(TypeError, match="not both"):
+        GatewaySettings(mllm_url=TWO[0], mllm_urls=TWO)
+    # both variables: the list wins when they agree, else it is refused as ambiguous
+    no_url_env.setenv("DUAL_AEB_GATEWAY_MLLM_URL", TWO[0])
+    no_url_env.setenv("DUAL_AEB_GATEWAY_MLLM_URLS", TWO[0])
+    assert GatewaySettings().mllm_urls == TWO[:1]
+    no_url_env.setenv("DUAL_AEB_GATEWAY_MLLM_URLS", ",".join(TWO))
+    with pytest.raises(ValueError, match="both set"):
+        GatewaySettings()
+
+
+@pytest.mark.parametrize("bad", ["ftp://host:1", "127.0.0.1:8102", "http://", f"{TWO[0]},{TWO[0]}/",
+                                 "[1, 2]", "[not json"])
+def test_bad_replica_lists_are_refused_naming_the_field(no_url_env: pytest.MonkeyPatch,
+                                                        bad: str) -> None:
+    with pytest.raises(ValidationError, match="mllm_urls"):
+        GatewaySettings(mllm_urls=bad)

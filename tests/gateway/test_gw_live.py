@@ -270,7 +270,7 @@ def test_dead_mllm_breaker_opens_and_latency_falls_to_the_rule_path(
             == 3
         assert metric(client, gw, 'dual_aeb_gateway_mllm_calls_total{outcome="breaker_open"}') \
             == 27
-        assert metric(client, gw, 'dual_aeb_gateway_breaker_state{upstream="mllm"}') == 2
+        assert metric(client, gw, 'dual_aeb_gateway_breaker_state{upstream="mllm-0"}') == 2
         body = scene(15.0).model_dump(mode="json", exclude_none=True)
         direct = []
         for _ in range(30):

@@ -153,9 +153,9 @@ def test_metrics_count_and_gauges_read_the_live_state() -> None:
         await asyncio.sleep(0.3)
         assert sample(svc, "dual_aeb_gateway_mllm_inflight") == 0
         assert sample(svc, "dual_aeb_gateway_mllm_calls_total", outcome="ok") == 3
-        assert sample(svc, "dual_aeb_gateway_breaker_state", upstream="mllm") == 0
-        svc.mllm_breaker.record_failure()  # no request since: the gauge still reads it
-        assert sample(svc, "dual_aeb_gateway_breaker_state", upstream="mllm") == 2
+        assert sample(svc, "dual_aeb_gateway_breaker_state", upstream="mllm-0") == 0
+        svc.replicas[0].breaker.record_failure()  # no request since: the gauge still reads it
+        assert sample(svc, "dual_aeb_gateway_breaker_state", upstream="mllm-0") == 2
         assert sample(svc, "dual_aeb_gateway_breaker_state", upstream="rule") == 0
         await svc.aclose()
     run(body)
@@ -196,7 +196,7 @@ def test_bounded_concurrency_towards_the_mllm() -> None:
             [FallbackReason.MLLM_SATURATED] * 3
         assert sample(svc, "dual_aeb_gateway_fallbacks_total", reason="mllm_saturated") == 3
         assert sample(svc, "dual_aeb_gateway_mllm_calls_total", outcome="saturated") == 3
-        assert svc.mllm_breaker.state == 0  # busy is not broken
+        assert svc.replicas[0].breaker.state == 0  # busy is not broken
         await svc.aclose()
     run(body)
 

@@ -170,3 +170,22 @@ def test_up_lowers_the_mllm_services_cpu_priority_only() -> None:
         finally:
             child.kill()
             child.wait()
+
+
+def test_up_passes_the_rule_workers_through() -> None:
+    import argparse
+
+    from cli import up
+
+    parser = argparse.ArgumentParser()
+    up.add_arguments(parser)
+
+    def rule_command(*argv: str) -> list[str]:
+        return {name: cmd for name, _, cmd in up._children(parser.parse_args(argv))}["rule"]
+
+    command = rule_command()
+    assert command[command.index("--workers") + 1] == "1"
+    command = rule_command("--rule-workers", "3")
+    assert command[command.index("--workers") + 1] == "3"
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--rule-workers", "0"])

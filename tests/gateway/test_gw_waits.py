@@ -90,10 +90,10 @@ def test_a_slow_answering_mllm_is_not_waited_for_and_its_verdicts_serve_later(
     assert {o.source for o in outs[first_verdict:]} == {Source.MLLM_CACHED}
     assert all(o.mllm_age_s is not None and o.mllm_age_s <= 3.0 for o in outs[first_verdict:])
 
-    assert gw.service.mllm_breaker.state == 0
+    assert gw.service.replicas[0].breaker.state == 0
     assert gw.sample("dual_aeb_gateway_mllm_calls_total", outcome="ok") >= 4
-    assert gw.sample("dual_aeb_gateway_mllm_latency_estimate_seconds") == pytest.approx(
-        JETSON_TRT_S)
+    assert gw.sample("dual_aeb_gateway_mllm_latency_estimate_seconds",
+                     upstream="mllm-0") == pytest.approx(JETSON_TRT_S)
     assert gw.sample("dual_aeb_gateway_mllm_waits_total", outcome="late") == 1
     assert gw.sample("dual_aeb_gateway_mllm_waits_total", outcome="skipped") \
         == reasons[FallbackReason.MLLM_PENDING] - 1
@@ -133,14 +133,15 @@ def test_a_hung_mllm_is_waited_for_once(gateways: list[Gateway]) -> None:
     assert {o.fallback_reason for o in outs} <= {FallbackReason.MLLM_PENDING, None}
     assert all(o.source == Source.RULE for o in outs)
     assert [o.action for o in outs[::2]] == ["emergency_braking"] * 20
-    assert gw.service.mllm_breaker.state == 0  # nothing has failed yet: calls are out
+    assert gw.service.replicas[0].breaker.state == 0  # nothing has failed yet: calls are out
 
     later = [gw.decide("hazard", t, ahead_m=15.0) for t in ticks(10.0)[40:]]
     assert all(o.timings_ms.mllm is None for o in later)
     assert gw.sample("dual_aeb_gateway_mllm_calls_total", outcome="timeout") >= 2
-    assert gw.service.mllm_breaker.state == 2
+    assert gw.service.replicas[0].breaker.state == 2
     assert later[-1].fallback_reason == FallbackReason.MLLM_UNAVAILABLE
-    assert gw.sample("dual_aeb_gateway_mllm_latency_estimate_seconds") >= 4.0
+    assert gw.sample("dual_aeb_gateway_mllm_latency_estimate_seconds",
+                     upstream="mllm-0") >= 4.0
 
 
 def test_a_fast_mllm_is_still_waited_for(gateways: list[Gateway]) -> None:
@@ -180,7 +181,7 @@ def test_saturation_is_not_unavailability(gateways: list[Gateway]) -> None:
     assert gw.sample("dual_aeb_gateway_mllm_calls_total", outcome="saturated") == 3
     assert gw.sample("dual_aeb_gateway_fallbacks_total", reason="mllm_saturated") == 3
     gw.decide("car-9", 2.0, ahead_m=15.0)  # the calls have answered: slots free again
-    assert gw.service.mllm_breaker.state == 0
+    assert gw.service.replicas[0].breaker.state == 0
     assert gw.sample("dual_aeb_gateway_mllm_calls_total", outcome="ok") == 2
 
 
@@ -194,5 +195,6 @@ def test_an_erroring_or_dead_mllm_opens_the_breaker(gateways: list[Gateway], fai
     outs = [gw.decide("car", t) for t in ticks(1.0)]
     assert [o.fallback_reason for o in outs[:3]] == [reason] * 3
     assert {o.fallback_reason for o in outs[3:]} == {FallbackReason.MLLM_UNAVAILABLE}
-    assert len(mllm.requests) == 3 and gw.service.mllm_breaker.state == 2
-    assert math.isnan(gw.sample("dual_aeb_gateway_mllm_latency_estimate_seconds"))
+    assert len(mllm.requests) == 3 and gw.service.replicas[0].breaker.state == 2
+    assert math.isnan(gw.sample("dual_aeb_gateway_mllm_latency_estimate_seconds",
+                                upstream="mllm-0"))
