@@ -38,13 +38,19 @@ def test_model_card_names_data_recipe_metrics_and_limits(tmp_path: Path) -> None
     (tmp_path / "train_log.jsonl").write_text("\n".join(json.dumps(
         {"step": i, "loss": 3.0 - i, "lm_loss": 2.0, "brake_loss": 0.5, "seconds": 1.5})
         for i in range(1, 3)) + "\n")
-    report = {"n": 240, "braking": {"precision": 0.91, "recall": 0.88},
-              "text": {"decision": {"bleu4": 0.4, "meteor": None, "rougeL": 0.6}},
-              "baselines": {"rule": {"braking": {"precision": 0.7, "recall": 0.95}}}}
-    card = default_model.model_card(manifest, tmp_path, report)
-    for needle in ("900 training samples", "--max-steps 1000", "2 optimizer steps",
-                   "| this model | 0.910 | 0.880 | 0.400 | - | 0.600 |", "| rule | 0.700",
-                   "## Limits", "simulator"):
+    decision = {"n": 240, "braking": {"precision": 0.91, "recall": 0.88, "f1": 0.895},
+                "baselines": {"rule": {"braking": {"precision": 0.7, "recall": 0.95}}}}
+    full = {"n": 120, "braking": {"precision": 0.5, "recall": 0.25},
+            "text": {"scenario": {"bleu4": 0.3, "meteor": 0.45, "rougeL": 0.5},
+                     "decision": {"bleu4": 0.4, "meteor": None, "rougeL": 0.6}}}
+    card = default_model.model_card(manifest, tmp_path,
+                                    {"decision": decision, "full": full})
+    for needle in ("900 training samples", f"--max-steps {default_model.RECIPE['max_steps']}",
+                   "2 optimizer steps", "--mode decision` (the gateway's), 240 samples",
+                   "| this model | 0.910 | 0.880 | 0.895 | - |", "| rule | 0.700 | 0.950",
+                   "--mode full`, 120 samples (braking precision 0.500, recall 0.250)",
+                   "| scenario | 0.300 | 0.450 | 0.500 |", "| objects | - | - | - |",
+                   "| decision | 0.400 | - | 0.600 |", "## Limits", "simulator"):
         assert needle in card, needle
     assert "## Open-loop metrics" not in default_model.model_card(manifest, tmp_path, None)
 
