@@ -31,7 +31,8 @@ from pathlib import Path
 
 from services.rule_aeb.config import RuleConfig
 
-__all__ = ["CURL_BODY", "UNTRAINED_MLLM_FLOOR_S", "add_arguments", "niceness", "run", "spawn"]
+__all__ = ["CURL_BODY", "MLLM_NICE", "UNTRAINED_MLLM_FLOOR_S", "add_arguments", "child_setup",
+           "niceness", "run", "spawn"]
 
 PLAN = [{"t": 0.5 * i, "x": 5.0 * i, "y": 0.0} for i in range(1, 7)]
 CURL_BODY = {"stream_id": "car-1", "timestamp": 0.0, "budget_ms": 50, "scene": {
@@ -46,6 +47,8 @@ CURL_BODY = {"stream_id": "car-1", "timestamp": 0.0, "budget_ms": 50, "scene": {
 # emergency_time can brake for contact further out, and that brake can still be lowered)
 UNTRAINED_MLLM_FLOOR_S: float = RuleConfig.model_fields["emergency_time"].default
 FLOOR_ENV = "DUAL_AEB_GATEWAY_HARD_BRAKE_FLOOR_S"
+# niceness added to the MLLM child: its seconds of compute yield to the millisecond path
+MLLM_NICE = 10
 
 
 class _Stop(Exception):
@@ -72,7 +75,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "tiny model)")
     parser.add_argument("--grace-s", type=float, default=10.0,
                         help="[s] SIGTERM to SIGKILL on shutdown")
-    parser.add_argument("--mllm-nice", type=_niceness, default=10,
+    parser.add_argument("--mllm-nice", type=_niceness, default=MLLM_NICE,
                         help="niceness (0-19) added to the MLLM service's CPU priority, the "
                         "rule service and the gateway keeping this process's: on a shared "
                         "CPU the slow path must not starve the quick one")
@@ -129,7 +132,8 @@ def _untrained_floor(args: argparse.Namespace) -> list[str]:
     return ["--hard-brake-floor-s", str(UNTRAINED_MLLM_FLOOR_S)]
 
 
-def _child_setup(nice: int) -> None:  # pragma: no cover - in the child, fork to exec
+def child_setup(nice: int) -> None:  # pragma: no cover - in the child, fork to exec
+    """Die with the parent (Linux), then lower the CPU priority by `nice` steps."""
     if sys.platform.startswith("linux"):
         import ctypes
 
@@ -142,7 +146,7 @@ def _child_setup(nice: int) -> None:  # pragma: no cover - in the child, fork to
 def spawn(command: list[str], *, nice: int = 0) -> subprocess.Popen:
     """Start one child: in its own session (a terminal's Ctrl-C reaches only `up`, which
     stops each child once), dying with `up`, `nice` steps below `up`'s CPU priority."""
-    return subprocess.Popen(command, preexec_fn=functools.partial(_child_setup, nice),
+    return subprocess.Popen(command, preexec_fn=functools.partial(child_setup, nice),
                             start_new_session=True, env={**os.environ})
 
 

@@ -12,19 +12,16 @@ import signal
 import subprocess
 import sys
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
+
+from cli.up import MLLM_NICE, child_setup
 
 __all__ = ["MLLM_KINDS", "Stack", "start_stack"]
 
 MLLM_KINDS = ("embedded", "fake", "none")
 HOST = "127.0.0.1"
 
-
-def _die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
-    if sys.platform.startswith("linux"):
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
 @dataclass
@@ -113,10 +110,11 @@ def start_stack(log_dir: Path, *, mllm: str, profile: str | None, fake_delay_s: 
         for name, _, command in plan:
             if name == "gateway":  # it warms its connections to the rule service at start
                 ready(["rule"])
+            nice = MLLM_NICE if name == "mllm" else 0  # as `dual-aeb up` runs it
             with open(log_dir / f"{name}.log", "wb") as log:
                 stack.procs[name] = subprocess.Popen(
                     [sys.executable, "-m", *command], env=env, stdout=log,
-                    stderr=subprocess.STDOUT, preexec_fn=_die_with_parent,
+                    stderr=subprocess.STDOUT, preexec_fn=partial(child_setup, nice),
                     start_new_session=True)
         ready([name for name, _, _ in plan])
     except BaseException:
