@@ -121,11 +121,8 @@ services:
       DUAL_AEB_GATEWAY_MLLM_URLS: "${DUAL_AEB_GATEWAY_MLLM_URLS:-http://mllm:8102}"
       DUAL_AEB_GATEWAY_LOG_PATH: /var/lib/dual-aeb/decisions.jsonl
       DUAL_AEB_GATEWAY_BUDGET_MS: "${DUAL_AEB_GATEWAY_BUDGET_MS:-50}"
-      # 2.0 s while the MLLM serves the embedded, untrained model (the rule's default
-      # emergency_time: under the default graded policy its verdicts may escalate but never
-      # lower a rule emergency brake); 1.0 s, the gateway's own default, or less once a
-      # trained checkpoint is mounted (DUAL_AEB_MLLM_MODEL)
-      DUAL_AEB_GATEWAY_HARD_BRAKE_FLOOR_S: "${DUAL_AEB_GATEWAY_HARD_BRAKE_FLOOR_S:-2.0}"
+      # the safety floor is the gateway's own default (hard_brake_floor_s, docs/gateway.md)
+      # unless set here: the image serves the trained default model
     volumes:
       - decisions:/var/lib/dual-aeb
     ports:
