@@ -7,6 +7,7 @@ library in-process (the simulator's and the fallback's path). Exceptions:
     UpstreamError                   any failed upstream call
      +-- UpstreamTimeout            no answer within the timeout (or the service's 504)
      +-- UpstreamUnavailable        connection refused / reset, 503: the service is not there
+     +-- UpstreamBusy               503 with Retry-After: there, but its queue is full
      +-- UpstreamFailed             any other status, or a body that is not the contract's
 """
 
@@ -33,6 +34,7 @@ __all__ = [
     "LocalRuleClient",
     "MllmClient",
     "RuleClient",
+    "UpstreamBusy",
     "UpstreamError",
     "UpstreamFailed",
     "UpstreamTimeout",
@@ -52,6 +54,12 @@ class UpstreamTimeout(UpstreamError):
 
 class UpstreamUnavailable(UpstreamError):
     kind = "unavailable"
+
+
+class UpstreamBusy(UpstreamError):
+    """The upstream is up and overloaded (503 with `Retry-After`): not a failure."""
+
+    kind = "busy"
 
 
 class UpstreamFailed(UpstreamError):
@@ -100,12 +108,14 @@ def _classify(exc: httpx.HTTPError, what: str) -> UpstreamError:
     return UpstreamFailed(f"{what}: {type(exc).__name__}: {exc}")
 
 
-def _check_status(status: int, content: bytes, what: str) -> None:
+def _check_status(status: int, content: bytes, what: str, *, retry_after: bool = False) -> None:
     if status == 200:
         return
     detail = content[:200].decode("utf-8", "replace")
     if status == 504:
         raise UpstreamTimeout(f"{what}: 504 {detail}")
+    if status == 503 and retry_after:
+        raise UpstreamBusy(f"{what}: 503 (busy) {detail}")
     if status == 503:
         raise UpstreamUnavailable(f"{what}: 503 {detail}")
     if 400 <= status < 500:
@@ -200,7 +210,8 @@ class HttpMllmClient:
                                                timeout=timeout_s)
         except httpx.HTTPError as exc:
             raise _classify(exc, "MLLM service") from exc
-        _check_status(response.status_code, response.content, "MLLM service")
+        _check_status(response.status_code, response.content, "MLLM service",
+                      retry_after="retry-after" in response.headers)
         try:
             return InferResponse.model_validate_json(response.content)
         except ValidationError as exc:

@@ -23,7 +23,7 @@ if TYPE_CHECKING:
 
 __all__ = ["REPLICA_OUTCOMES", "WAIT_OUTCOMES", "GatewayMetrics"]
 
-REPLICA_OUTCOMES = ("ok", "timeout", "error", "unavailable")
+REPLICA_OUTCOMES = ("ok", "timeout", "error", "unavailable", "busy")
 
 WAIT_OUTCOMES = ("answered", "failed", "late", "skipped")
 # [s] from a fast GPU's tens of milliseconds to the paper's Jetson Orin (3.87 s)
@@ -47,13 +47,14 @@ class GatewayMetrics:
         self.fallbacks = Counter("dual_aeb_gateway_fallbacks_total",
                                  "decisions that fell back, by reason", ["reason"], registry=r)
         self.mllm_calls = Counter("dual_aeb_gateway_mllm_calls_total",
-                                  "MLLM calls by outcome (ok, timeout, error, unavailable), all "
-                                  "replicas together, and calls not made (breaker_open: no "
-                                  "replica available; saturated: the healthy ones full)",
+                                  "MLLM calls by outcome (ok, timeout, error, unavailable, "
+                                  "busy), all replicas together, and calls not made "
+                                  "(breaker_open: no replica available; saturated: the "
+                                  "healthy ones full)",
                                   ["outcome"], registry=r)
         self.replica_calls = Counter("dual_aeb_gateway_mllm_replica_calls_total",
                                      "MLLM calls by replica and outcome (ok, timeout, error, "
-                                     "unavailable)", ["upstream", "outcome"], registry=r)
+                                     "unavailable, busy)", ["upstream", "outcome"], registry=r)
         self.mllm_waits = Counter("dual_aeb_gateway_mllm_waits_total",
                                   "requests with a running MLLM call to wait for, by what came "
                                   "of it: answered, failed, late (waited to the deadline) or "
@@ -88,7 +89,7 @@ class GatewayMetrics:
         self.streams = Gauge("dual_aeb_gateway_streams", "streams held", registry=r)
         self.mllm_inflight = Gauge("dual_aeb_gateway_mllm_inflight",
                                    "MLLM calls in flight, all replicas together", registry=r)
-        for outcome in ("ok", "timeout", "error", "unavailable", "breaker_open", "saturated"):
+        for outcome in (*REPLICA_OUTCOMES, "breaker_open", "saturated"):
             self.mllm_calls.labels(outcome)
         for outcome in WAIT_OUTCOMES:
             self.mllm_waits.labels(outcome)

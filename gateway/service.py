@@ -76,7 +76,7 @@ __all__ = ["DecideService", "MllmOutcome", "input_digest"]
 logger = logging.getLogger("dual_aeb.gateway")
 
 _FALLBACK = {"timeout": FallbackReason.MLLM_TIMEOUT, "error": FallbackReason.MLLM_ERROR,
-             "rejected": FallbackReason.MLLM_ERROR,
+             "rejected": FallbackReason.MLLM_ERROR, "busy": FallbackReason.MLLM_SATURATED,
              "unavailable": FallbackReason.MLLM_UNAVAILABLE}
 MLLM_CLIENT_SLACK_S = 0.25  # [s] past the MLLM's own deadline (it answers 504) we give up
 
@@ -402,6 +402,8 @@ class DecideService:
             kind = exc.kind if isinstance(exc, UpstreamError) else "timeout"
             if kind == "rejected":  # a 4xx: the MLLM is healthy, this input was not
                 replica.breaker.record_success()
+            elif kind == "busy":  # its queue is full: overload, not failure
+                replica.breaker.release()
             else:
                 replica.breaker.record_failure()
             if kind == "timeout":  # it ran this long without an answer

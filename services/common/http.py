@@ -34,9 +34,11 @@ M = TypeVar("M", bound=BaseModel)
 
 
 class ServiceError(Exception):
-    """An error a client can act on; `status` is the HTTP status it maps to."""
+    """An error a client can act on; `status` is the HTTP status it maps to, `headers` what
+    the answer adds (e.g. `Retry-After` on an overload 503)."""
 
     status: int = 400
+    headers: dict[str, str] = {}
 
     def __init__(self, message: str, status: int | None = None) -> None:
         super().__init__(message)
@@ -87,7 +89,8 @@ def install_common(app: FastAPI, *, registry: CollectorRegistry,
 
     @app.exception_handler(ServiceError)
     async def _service(_: Request, exc: ServiceError) -> JSONResponse:
-        return JSONResponse(status_code=exc.status, content={"detail": str(exc)})
+        return JSONResponse(status_code=exc.status, content={"detail": str(exc)},
+                            headers=exc.headers or None)
 
     @app.get("/healthz")
     async def healthz() -> dict[str, str]:

@@ -3,7 +3,7 @@
     ServiceError (services.common.http)
      +-- MLLMError
           +-- NotReady           503  the model is still loading; retry after /readyz is 200
-          +-- QueueFull          503  max_queue requests are waiting; retry or raise --max-queue
+          +-- QueueFull          503  max_queue requests are waiting (Retry-After: 1)
           +-- EngineClosed       503  the service is shutting down
           +-- DeadlineExceeded   504  deadline_ms passed before an answer; no more compute spent
           +-- ModelFailure       500  the model raised on a batch (a server fault, not the client's)
@@ -33,7 +33,11 @@ class NotReady(MLLMError):
 
 
 class QueueFull(MLLMError):
+    """Overload, not failure: the answer says `Retry-After`, so a client (the gateway) can
+    tell a busy service from a broken one."""
+
     status = 503
+    headers = {"Retry-After": "1"}
 
 
 class EngineClosed(MLLMError):

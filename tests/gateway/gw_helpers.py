@@ -8,6 +8,7 @@ from pathlib import Path
 
 from bench.live import free_port, live, wait_ready  # noqa: F401  (one copy, shared)
 from gateway.clients import (
+    UpstreamBusy,
     UpstreamFailed,
     UpstreamRejected,
     UpstreamTimeout,
@@ -103,6 +104,8 @@ class FakeMllm:
                 await asyncio.sleep(self.delay_s)
             if self.fail == "unavailable":
                 raise UpstreamUnavailable("fake MLLM down")
+            if self.fail == "busy":
+                raise UpstreamBusy("fake MLLM: 503 (busy) queue full")
             if self.fail == "timeout":
                 raise UpstreamTimeout("fake MLLM late")
             if self.fail == "rejected":

@@ -185,6 +185,20 @@ def test_saturation_is_not_unavailability(gateways: list[Gateway]) -> None:
     assert gw.sample("dual_aeb_gateway_mllm_calls_total", outcome="ok") == 2
 
 
+def test_a_busy_mllm_is_saturated_not_broken(gateways: list[Gateway]) -> None:
+    """Its queue full (503 with Retry-After): mllm_saturated on every call, the breaker never
+    opens, so the calls go on and the next free slot is used."""
+    mllm = FakeMllm(fail="busy", delay_s=0.002)
+    gw = Gateway(mllm, rule=FakeRule(rule_decision("early_warning", 2.5)), breaker_failures=3)
+    gateways.append(gw)
+    outs = [gw.decide("car", t) for t in ticks(1.0)]
+    assert {o.fallback_reason for o in outs} == {FallbackReason.MLLM_SATURATED}
+    assert len(mllm.requests) == len(outs) and gw.service.replicas[0].breaker.state == 0
+    assert gw.sample("dual_aeb_gateway_mllm_calls_total", outcome="busy") == len(outs)
+    mllm.fail = None
+    assert gw.decide("car", 1.2).source == Source.MLLM
+
+
 @pytest.mark.parametrize("fail, reason", [("error", FallbackReason.MLLM_ERROR),
                                           ("unavailable", FallbackReason.MLLM_UNAVAILABLE)])
 def test_an_erroring_or_dead_mllm_opens_the_breaker(gateways: list[Gateway], fail: str,
