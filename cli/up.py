@@ -32,7 +32,7 @@ from pathlib import Path
 from services.rule_aeb.config import RuleConfig
 
 __all__ = ["CURL_BODY", "MLLM_NICE", "UNTRAINED_MLLM_FLOOR_S", "add_arguments", "child_setup",
-           "niceness", "run", "spawn"]
+           "niceness", "run", "spawn", "untrained_floor_flags"]
 
 PLAN = [{"t": 0.5 * i, "x": 5.0 * i, "y": 0.0} for i in range(1, 7)]
 CURL_BODY = {"stream_id": "car-1", "timestamp": 0.0, "budget_ms": 50, "scene": {
@@ -120,12 +120,17 @@ def _children(args: argparse.Namespace) -> list[tuple[str, str, list[str]]]:
 
 
 def _untrained_floor(args: argparse.Namespace) -> list[str]:
-    """The gateway's floor flag when the untrained tiny model serves (a checkout without the
-    shipped trained model) and the user set none: its random verdicts must not cancel a rule
-    emergency brake. With the trained default model the gateway's own floor applies."""
+    return untrained_floor_flags(serves_embedded=not args.no_mllm and args.model is None)
+
+
+def untrained_floor_flags(*, serves_embedded: bool) -> list[str]:
+    """The gateway's floor flag when the MLLM serves the embedded model, that model is the
+    untrained tiny one (a checkout without the shipped trained model) and the user set no
+    floor: its random verdicts must not cancel a rule emergency brake. With the trained
+    default model the gateway's own floor applies."""
     from services.mllm_aeb.config import EMBEDDED_MODEL_DIR
 
-    if args.no_mllm or args.model is not None or FLOOR_ENV in os.environ:
+    if not serves_embedded or FLOOR_ENV in os.environ:
         return []
     if (EMBEDDED_MODEL_DIR / "dual_aeb.json").is_file():
         return []

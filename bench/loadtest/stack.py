@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 
-from cli.up import MLLM_NICE, child_setup
+from cli.up import MLLM_NICE, child_setup, untrained_floor_flags
 
 __all__ = ["MLLM_KINDS", "Stack", "start_stack"]
 
@@ -46,18 +46,6 @@ class Stack:
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
-
-
-def _untrained_floor(mllm: str) -> list[str]:
-    """The gateway's safety floor when the untrained tiny model serves, as `dual-aeb up`
-    sets it (its random verdicts must not lower a rule emergency brake)."""
-    from cli.up import FLOOR_ENV, UNTRAINED_MLLM_FLOOR_S
-    from services.mllm_aeb.config import EMBEDDED_MODEL_DIR
-
-    if mllm != "embedded" or FLOOR_ENV in os.environ \
-            or (EMBEDDED_MODEL_DIR / "dual_aeb.json").is_file():
-        return []
-    return ["--hard-brake-floor-s", str(UNTRAINED_MLLM_FLOOR_S)]
 
 
 def start_stack(log_dir: Path, *, mllm: str, profile: str | None, fake_delay_s: float,
@@ -92,7 +80,8 @@ def start_stack(log_dir: Path, *, mllm: str, profile: str | None, fake_delay_s: 
     plan.append(("gateway", url % gw_port,
                  [*serve, "gateway", "--host", HOST, "--port", str(gw_port), "--rule-url",
                   url % rule_port, "--mllm-url", upstream or "", "--log-path",
-                  str(log_dir / "decisions.jsonl"), *_untrained_floor(mllm)]))
+                  str(log_dir / "decisions.jsonl"),
+                  *untrained_floor_flags(serves_embedded=mllm == "embedded")]))
     stack = Stack(gateway=url % gw_port, rule=url % rule_port, mllm=mllm_url,
                   mllm_upstream=upstream)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
