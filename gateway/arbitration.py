@@ -28,11 +28,18 @@ emergency_braking):
     X is emergency_braking with      emergency_braking        mllm(_cached) if Y agrees,
       contact <= hard_brake_floor_s                           else rule ("safety floor")
     Y == X (confirms)                X                        mllm / mllm_cached
-    Y > X (escalates)                Y (X if not allowed)     mllm(_cached) / rule
+    Y > X (escalates)                Y, if allowed and Y goes mllm(_cached) / rule
+                                     beyond the prompt it
+                                     judged; else X
     Y < X (de-escalates)             Y, if allowed, the       mllm(_cached) / rule
                                      verdict's outputs agree
                                      and it was shown a rule
                                      action >= X; else X
+
+A verdict that only repeated its prompt (Y no worse than the rule action it judged) adds
+nothing the rule did not know: once the rule has lowered that action, the rule's newer view
+stands (`prompt_echo`), so an echoed brake does not outlast the rule's own by the verdict's
+freshness. A verdict that raised its prompt (the MLLM saw what the rule could not) escalates.
 
 brake is true exactly when the final action is emergency_braking. brake_signal is the MLLM's
 brake_probability when its verdict decided (source mllm / mllm_cached), else the rule's
@@ -47,7 +54,7 @@ how old the world it describes is, however long the MLLM took.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import StrEnum
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -55,7 +62,8 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from proto import Action, InferResponse, RuleDecision, Source
 
 __all__ = ["SEVERITY", "ArbitrationConfig", "Basis", "Final", "Verdict", "arbitrate",
-           "is_fresh", "mllm_due", "rule_signal", "signal_problem", "verdict_action"]
+           "arbitrate_with", "is_fresh", "mllm_due", "rule_signal", "signal_problem",
+           "verdict_action"]
 
 SEVERITY: dict[Action, int] = {Action.NORMAL: 0, Action.EARLY_WARNING: 1,
                                Action.EMERGENCY_BRAKING: 2}
@@ -79,6 +87,9 @@ class ArbitrationConfig(BaseModel):
                                    "(the paper's occluded pedestrian)")
     allow_deescalation: bool = Field(True, description="the MLLM may lower the rule's action "
                                      "(the paper's face printed on a truck)")
+    escalate_echoes: bool = Field(False, description="let a verdict that only repeated the "
+                                  "rule action in its prompt hold that action after the rule "
+                                  "has lowered it (an echoed brake outlasting the rule's own)")
     deescalate_unseen: bool = Field(False, description="let a verdict lower a rule action more "
                                     "severe than the one in the prompt it answered, or one "
                                     "raised for another critical agent")
@@ -168,7 +179,7 @@ class Final:
     verdict_action: Action | None = None  # Y, the verdict's action, when it was fresh
     basis: Basis | None = None  # which MLLM output made Y
     # why a given verdict did not decide (None: it decided, or there was none): stale,
-    # safety_floor, escalation_disabled, deescalation_disabled, split_verdict,
+    # safety_floor, escalation_disabled, prompt_echo, deescalation_disabled, split_verdict,
     # judged_milder_prompt, judged_other_agent
     unused: str | None = None
 
@@ -251,6 +262,12 @@ def arbitrate(rule: RuleDecision, verdict: Verdict | None = None, *,
         if not config.allow_escalation:
             return rule_stands(f"rule: {x.value}; {word} escalation to {y.value} disabled",
                                "escalation_disabled")
+        judged = verdict.judged_action
+        if not config.escalate_echoes and judged is not None \
+                and SEVERITY[y] <= SEVERITY[Action(judged)]:
+            return rule_stands(f"rule: {x.value}; the {word} only repeated its prompt's "
+                               f"{Action(judged).value}, which the rule has since lowered",
+                               "prompt_echo")
         return mllm_decides(f"{word} escalates {x.value} -> {y.value}")
     if not config.allow_deescalation:
         return rule_stands(f"rule: {x.value}; {word} de-escalation to {y.value} disabled",
@@ -270,3 +287,25 @@ def arbitrate(rule: RuleDecision, verdict: Verdict | None = None, *,
                            f"judged {verdict.judged_agent_id or 'no agent'} and may not lower it "
                            f"to {y.value}", "judged_other_agent")
     return mllm_decides(f"{word} de-escalates {x.value} -> {y.value}")
+
+
+def arbitrate_with(rule: RuleDecision, newest: Verdict | None, judging: Verdict | None = None,
+                   *, config: ArbitrationConfig | None = None) -> tuple[Final, Verdict | None]:
+    """(final, the verdict it considered): `arbitrate` with the stream's newest verdict, or,
+    when that one may not lower the rule's action because it answered a milder prompt, with
+    `judging`, the stream's newest verdict that answered a prompt with at least the rule's
+    action (it was shown what the rule says now). Without it a rule that flickers between
+    warning and emergency braking on a phantom would have each new brake stand until a call
+    made during it answers."""
+    config = config or ArbitrationConfig()
+    final = arbitrate(rule, newest, config=config)
+    if final.unused != "judged_milder_prompt" or judging is None or judging is newest:
+        return final, newest
+    if judging.judged_action is None \
+            or SEVERITY[Action(judging.judged_action)] < SEVERITY[Action(rule.action)]:
+        return final, newest
+    other = arbitrate(rule, judging, config=config)
+    if other.source is Source.RULE:
+        return final, newest
+    return replace(other, reason=f"{other.reason}; the newest verdict that judged "
+                   f"{Action(judging.judged_action).value}"), judging

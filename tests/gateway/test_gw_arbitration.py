@@ -13,6 +13,7 @@ from gateway.arbitration import (
     Basis,
     Verdict,
     arbitrate,
+    arbitrate_with,
     rule_signal,
     verdict_action,
 )
@@ -115,6 +116,44 @@ def test_a_verdict_may_not_lower_a_rule_action_worse_than_the_one_it_judged() ->
     assert arbitrate(rule, verdict(N, judged=W),
                      config=ArbitrationConfig(deescalate_unseen=True)).action == N
     assert arbitrate(rule_decision(W, 2.5), verdict(E, judged=N)).action == E  # may escalate
+
+
+def test_a_verdict_that_only_repeated_its_prompt_does_not_outlast_the_rule() -> None:
+    """The held stop: the rule's brake, echoed by the MLLM, ends when the rule's ends."""
+    out = arbitrate(rule_decision(N), verdict(E, cached=True, judged=E))
+    assert (out.action, out.source, out.unused) == (N, Source.RULE, "prompt_echo")
+    assert "only repeated" in out.reason
+    assert arbitrate(rule_decision(W, 2.5), verdict(E, judged=E)).unused == "prompt_echo"
+    assert arbitrate(rule_decision(N), verdict(W, judged=E)).action == N  # W < judged E
+    # a verdict that raised its prompt saw what the rule did not: it escalates
+    out = arbitrate(rule_decision(N), verdict(E, cached=True, judged=N))
+    assert (out.action, out.source, out.unused) == (E, Source.MLLM_CACHED, None)
+    assert arbitrate(rule_decision(N), verdict(E, judged=W)).action == E
+    assert arbitrate(rule_decision(N), verdict(E)).action == E  # no prompt known: as before
+    echoes = ArbitrationConfig(escalate_echoes=True)
+    assert arbitrate(rule_decision(N), verdict(E, judged=E), config=echoes).action == E
+
+
+def test_the_newest_verdict_that_judged_the_rules_action_may_lower_it() -> None:
+    """The phantom that flickers between warning and emergency braking: the newest verdict
+    answered the warning; an older fresh one answered the emergency brake."""
+    rule = rule_decision(E, 1.5)
+    newest = verdict(N, cached=True, age=0.3, judged=W)
+    older = verdict(N, cached=True, age=1.1, judged=E)
+    final, used = arbitrate_with(rule, newest, older)
+    assert (final.action, final.source, used) == (N, Source.MLLM_CACHED, older)
+    assert "the newest verdict that judged emergency_braking" in final.reason
+    # without one, or with one that judged less, or one that may not decide: the newest's
+    # refusal stands
+    for judging in (None, verdict(N, age=1.1, judged=W), verdict(N, age=3.5, judged=E),
+                    verdict(N, age=1.1, judged=E, agent="ped-1")):
+        final, used = arbitrate_with(rule, newest, judging)
+        assert (final.action, final.unused, used) == (E, "judged_milder_prompt", newest)
+    # only when the newest may not lower it for that reason
+    final, used = arbitrate_with(rule, verdict(E, judged=W), older)
+    assert (final.action, final.source, used.judged_action) == (E, Source.MLLM, Action(W))
+    final, used = arbitrate_with(rule_decision(E, 0.8), newest, older)  # the safety floor
+    assert (final.action, final.unused, used) == (E, "safety_floor", newest)
 
 
 def test_a_verdict_about_another_agent_may_not_lower_a_new_brake() -> None:
