@@ -10,13 +10,14 @@ One request, against its deadline `received_at + budget_ms - margin_ms`:
    never past the deadline less `local_rule_reserve_ms`; if the service fails, is late or its
    breaker is open, the rule library decides in-process (`rule_service_unavailable`).
 2. The stream's state takes the frame. The MLLM is wanted when the rule decision is not
-   normal, or when `mllm_interval_s` (stream clock) has passed since the stream's last call,
-   and only once the stream has a frame. If the stream's one call is in flight, the request
-   joins that one, unless the stream holds a fresh verdict (then that verdict applies at
-   once); else a call goes out to the MLLM replica with the fewest calls in flight among those
-   whose breaker is closed (or half-open, for its probe) and that hold fewer than
-   `mllm_max_inflight` calls (`gateway.replicas`); with none, no call: `mllm_saturated` if a
-   healthy replica was full, else `mllm_unavailable`. No wait, no queue.
+   normal or the stream's latest answer was an emergency brake, or when `mllm_interval_s`
+   (stream clock) has passed since the stream's last call, and only once the stream has a
+   frame. If the stream's one call is in flight, the request joins that one, unless the
+   stream holds a fresh verdict (then that verdict applies at once); else a call goes out to
+   the MLLM replica with the fewest calls in flight among those whose breaker is closed (or
+   half-open, for its probe) and that hold fewer than `mllm_max_inflight` calls
+   (`gateway.replicas`); with none, no call: `mllm_saturated` if a healthy replica was full,
+   else `mllm_unavailable`. No wait, no queue.
 3. The request waits for its call only if the call can plausibly answer before the deadline
    (`gateway.latency`: the recently measured latency of the call's replica, the call's age,
    the oldest call still out on that replica), and then at most until the deadline. An
@@ -64,7 +65,7 @@ from proto import (
 )
 from services.common.http import ServiceError
 
-from .arbitration import Final, Verdict, arbitrate, is_fresh, mllm_due
+from .arbitration import SEVERITY, Final, Verdict, arbitrate_with, is_fresh, mllm_due
 from .breaker import CircuitBreaker
 from .clients import LocalRuleClient, MllmClient, RuleClient, UpstreamError
 from .config import GatewaySettings
@@ -124,6 +125,14 @@ class _MllmPath:
     waited_ms: float | None = None
     replica: str | None = None  # where the call this request sent or joined went
     verdict_replica: str | None = None  # the replica whose verdict `verdict` is
+    judging: Verdict | None = None  # the newest fresh verdict judging >= the rule's action
+    judging_replica: str | None = None
+
+
+def _cached(verdict: CachedVerdict, timestamp: float) -> Verdict:
+    """A held verdict as the arbitration sees it from a request at `timestamp`."""
+    return Verdict(verdict.response, timestamp - verdict.window_end, cached=True,
+                   judged_action=verdict.judged_action, judged_agent_id=verdict.judged_agent_id)
 
 
 class DecideService:
@@ -250,8 +259,13 @@ class DecideService:
         hash_input()  # (if the rule call did not)
         state = self.streams.get(request.stream_id, owner=client)
         state.observe(request.timestamp, request.frame)
+        state.note_rule(request.timestamp, rule)
         path = await self._mllm_path(state, request, rule, deadline)
-        final = arbitrate(rule, path.verdict, config=self._arbitration)
+        final, considered = arbitrate_with(rule, path.verdict, path.judging,
+                                           config=self._arbitration)
+        if considered is not path.verdict:
+            path.verdict, path.verdict_replica = considered, path.judging_replica
+        state.last_action = final.action
 
         verdict = path.verdict if final.verdict_fresh else None
         fallback = rule_fallback or path.fallback
@@ -322,7 +336,12 @@ class DecideService:
         return state.keeps(request.timestamp) or self._wanted(state, request.timestamp, rule)
 
     def _wanted(self, state: StreamState, timestamp: float, rule: RuleDecision) -> bool:
-        return mllm_due(rule.action, state.last_call, timestamp, self.settings.mllm_interval_s)
+        """The MLLM policy (`mllm_due`), also due while the stream's latest answer was an
+        emergency brake: a brake a verdict holds where the rules see none is asked about
+        again at once, so it lasts only while the MLLM still sees its cause."""
+        action = (Action.EMERGENCY_BRAKING if state.last_action is Action.EMERGENCY_BRAKING
+                  else Action(rule.action))
+        return mllm_due(action, state.last_call, timestamp, self.settings.mllm_interval_s)
 
     def _fresh(self, verdict: CachedVerdict | None, timestamp: float) -> bool:
         return verdict is not None and is_fresh(timestamp - verdict.window_end,
@@ -374,16 +393,27 @@ class DecideService:
                                            cached=False, judged_action=fresh.judged_action,
                                            judged_agent_id=fresh.judged_agent_id)
                     path.verdict_replica = fresh.replica
+                    self._judging(state, request.timestamp, rule, fresh, path)
                     return path
                 if outcome.kind != "ok":
                     path.fallback = _FALLBACK[outcome.kind]
         cached = state.verdict
         if cached is not None:
-            path.verdict = Verdict(cached.response, request.timestamp - cached.window_end,
-                                   cached=True, judged_action=cached.judged_action,
-                                   judged_agent_id=cached.judged_agent_id)
+            path.verdict = _cached(cached, request.timestamp)
             path.verdict_replica = cached.replica
+        self._judging(state, request.timestamp, rule, cached, path)
         return path
+
+    def _judging(self, state: StreamState, timestamp: float, rule: RuleDecision,
+                 used: CachedVerdict | None, path: _MllmPath) -> None:
+        """Set `path.judging`: the stream's newest fresh verdict (other than `used`) that
+        answered a prompt with at least the rule's action (`arbitrate_with`)."""
+        floor = SEVERITY[Action(rule.action)]
+        held = [v for a, v in state.by_judged.items()
+                if SEVERITY[a] >= floor and v is not used and self._fresh(v, timestamp)]
+        if held:
+            newest = max(held, key=lambda v: v.window_end)
+            path.judging, path.judging_replica = _cached(newest, timestamp), newest.replica
 
     def expected_in(self, task: asyncio.Task[MllmOutcome]) -> float:
         """[s] from now until the running call `task` is expected to answer
@@ -419,12 +449,13 @@ class DecideService:
                 rule: RuleDecision, frames: list[str], window_end: float
                 ) -> asyncio.Task[MllmOutcome]:
         state.last_call = request.timestamp
+        asked = state.prompt_rule(request.timestamp, rule, self.settings.window_span_s)
         infer = InferRequest(stream_id=request.stream_id, frames=frames,
-                             aeb_prompt=rule.aeb_prompt, mode=self.settings.mllm_mode,
+                             aeb_prompt=asked.aeb_prompt, mode=self.settings.mllm_mode,
                              deadline_ms=self.settings.mllm_deadline_ms)
         sent_at = self._clock()
         task = asyncio.create_task(self._call_mllm(replica, state, infer, window_end,
-                                                   Action(rule.action), rule.critical_agent_id,
+                                                   Action(asked.action), asked.critical_agent_id,
                                                    state.episode, sent_at))
         state.inflight = task
         self._calls[task] = replica
@@ -474,7 +505,7 @@ class DecideService:
         m.mllm_call_seconds(name).observe(latency_s)
         verdict = CachedVerdict(response, window_end, judged, judged_agent, name)
         if state.episode == episode:
-            state.verdict = verdict
+            state.keep_verdict(verdict)
         return MllmOutcome("ok", verdict, episode, replica=name)
 
     # -- bookkeeping -----------------------------------------------------------------------

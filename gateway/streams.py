@@ -16,7 +16,9 @@ from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from proto import Action, InferResponse
+from proto import Action, InferResponse, RuleDecision
+
+from .arbitration import SEVERITY
 
 __all__ = ["CachedVerdict", "StreamState", "StreamTable"]
 
@@ -40,7 +42,11 @@ class StreamState:
     newest: tuple[float, str] | None = None
     last_timestamp: float | None = None  # [s] stream clock of the latest request
     last_call: float | None = None  # [s] stream clock when the last MLLM call went out
-    verdict: CachedVerdict | None = None
+    last_action: Action = Action.NORMAL  # the stream's latest answered (final) action
+    worst_rule: tuple[float, RuleDecision] | None = None  # (timestamp, decision) since the
+    # last call: the rule's most severe decision (the newest of equals)
+    verdict: CachedVerdict | None = None  # the newest
+    by_judged: dict[Action, CachedVerdict] = field(default_factory=dict)  # newest per judged
     inflight: asyncio.Task | None = None  # the one MLLM call this stream may have
     episode: int = 0
     seen_at: float = 0.0  # [s] wall clock (monotonic) of the latest request
@@ -56,6 +62,9 @@ class StreamState:
             self.newest = None
             self.last_call = None
             self.verdict = None
+            self.by_judged.clear()
+            self.last_action = Action.NORMAL
+            self.worst_rule = None
             self.episode += 1
         self.last_timestamp = timestamp
         if frame is None:
@@ -83,6 +92,29 @@ class StreamState:
         else:
             items = items[-self.window_frames:]
         return [f for _, f in items], self.newest[0]
+
+    def note_rule(self, timestamp: float, rule: RuleDecision) -> None:
+        """Take a request's rule decision into the worst one since the last call."""
+        worst = self.worst_rule
+        if worst is None or SEVERITY[Action(rule.action)] >= SEVERITY[Action(worst[1].action)]:
+            self.worst_rule = (timestamp, rule)
+
+    def prompt_rule(self, timestamp: float, rule: RuleDecision, span_s: float) -> RuleDecision:
+        """The rule decision a call at `timestamp` asks the MLLM about: the most severe since
+        the last call if it lies inside the window (`span_s`) and is worse than `rule`, else
+        `rule`. A brake the rule raised while the previous call ran is then judged by the
+        next one, over frames that show it."""
+        worst = self.worst_rule
+        self.worst_rule = None
+        if worst is not None and timestamp - worst[0] <= span_s \
+                and SEVERITY[Action(worst[1].action)] > SEVERITY[Action(rule.action)]:
+            return worst[1]
+        return rule
+
+    def keep_verdict(self, verdict: CachedVerdict) -> None:
+        """Hold an answered call's verdict: the newest, and the newest for its judged action."""
+        self.verdict = verdict
+        self.by_judged[verdict.judged_action] = verdict
 
     def busy(self) -> bool:
         return self.inflight is not None and not self.inflight.done()

@@ -397,3 +397,67 @@ def test_a_stream_forgotten_for_idleness_starts_afresh_whatever_its_clock() -> N
         assert svc.streams.peek("car").owner == "car-b"
         await svc.aclose()
     run(body)
+
+
+def test_a_brake_the_mllm_raised_is_asked_about_again_at_once() -> None:
+    """The rules see nothing; the MLLM's escalation holds only while the MLLM, asked again
+    on the next request (not after the 2.5 s interval), still sees its cause."""
+    async def body() -> None:
+        mllm = FakeMllm("emergency_braking", p=0.9)
+        svc = service(mllm=mllm)  # FakeRule: normal throughout
+        out = await svc.decide(request("car", 0.0))
+        assert (out.action, out.source) == ("emergency_braking", Source.MLLM)
+        mllm.action, mllm.p = "normal", 0.1
+        out = await svc.decide(request("car", 0.1))
+        assert len(mllm.requests) == 2  # asked again, 0.1 s after the last call
+        assert (out.action, out.source) == ("normal", Source.MLLM)
+        await svc.decide(request("car", 0.2))
+        assert len(mllm.requests) == 2  # back to the interval
+        await svc.aclose()
+    run(body)
+
+
+def test_a_phantom_flickering_between_warning_and_brake_is_lowered_by_the_verdict_on_the_brake(
+        ) -> None:
+    """The newest verdict answered the rule's warning; the rule brakes again while the next
+    call runs: the older fresh verdict that answered its brake (for the same agent) decides."""
+    async def body() -> None:
+        rule = FakeRule(rule_decision("emergency_braking", 1.5))
+        mllm = FakeMllm("normal", p=0.05)
+        svc = service(rule=rule, mllm=mllm)
+        out = await svc.decide(request("car", 0.0))  # judged emergency_braking: lowered
+        assert (out.action, out.source) == ("normal", Source.MLLM)
+        rule.decision = rule_decision("early_warning", 2.5)
+        out = await svc.decide(request("car", 0.1))  # judged early_warning
+        assert (out.action, out.source) == ("normal", Source.MLLM)
+        rule.decision = rule_decision("emergency_braking", 1.6)
+        mllm.delay_s = 0.3  # this request's own call cannot answer within its budget
+        out = await svc.decide(request("car", 0.2, budget_ms=20))
+        assert len(mllm.requests) == 3
+        assert (out.action, out.source, out.mllm_age_s) == ("normal", Source.MLLM_CACHED, 0.2)
+        assert "the newest verdict that judged emergency_braking" in out.reason
+        await svc.aclose()
+    run(body)
+
+
+def test_a_brake_raised_during_a_call_is_the_next_calls_prompt() -> None:
+    async def body() -> None:
+        rule = FakeRule(rule_decision("early_warning", 2.4))
+        mllm = FakeMllm("normal", p=0.05, delay_s=0.2)
+        svc = service(rule=rule, mllm=mllm)
+        await svc.decide(request("car", 0.0, budget_ms=20))  # call 1: the warning
+        rule.decision = rule_decision("emergency_braking", 1.9)
+        out = await svc.decide(request("car", 0.1, budget_ms=20))  # joins call 1
+        assert out.action == "emergency_braking" and len(mllm.requests) == 1
+        await asyncio.sleep(0.25)
+        rule.decision = rule_decision("early_warning", 2.1)
+        await svc.decide(request("car", 0.2, budget_ms=20))  # call 2
+        await asyncio.sleep(0)  # (a call not waited for starts once the request is answered)
+        assert [r.aeb_prompt for r in mllm.requests] == [
+            "Initial decision: early_warning.", "Initial decision: emergency_braking."]
+        await asyncio.sleep(0.25)
+        await svc.decide(request("car", 0.3, budget_ms=20))  # call 3: the present again
+        await asyncio.sleep(0)
+        assert mllm.requests[-1].aeb_prompt == "Initial decision: early_warning."
+        await svc.aclose()
+    run(body)

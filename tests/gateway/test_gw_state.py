@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from gw_helpers import infer_response
+from gw_helpers import infer_response, rule_decision
 
 from gateway.breaker import BreakerState, CircuitBreaker
 from gateway.streams import CachedVerdict, StreamState, StreamTable
@@ -116,3 +116,21 @@ def test_a_repeated_timestamp_still_sends_the_newest_frame() -> None:
     state.observe(1.0, "a")
     state.observe(1.0, "b")
     assert state.window() == (["a", "b"], 1.0)
+
+
+def test_a_call_asks_about_the_worst_rule_decision_since_the_last_one() -> None:
+    state = StreamState(window_frames=5, spacing_s=0.4)
+    brake = rule_decision("emergency_braking", 1.9)
+    warn, calm = rule_decision("early_warning", 2.1), rule_decision("normal")
+    for t, rule in ((0.0, warn), (0.1, brake), (0.2, warn), (0.3, calm)):
+        state.note_rule(t, rule)
+    assert state.prompt_rule(0.4, calm, span_s=1.6) is brake  # then forgotten: one call
+    assert state.prompt_rule(0.5, calm, span_s=1.6) is calm
+    state.note_rule(1.0, brake)
+    assert state.prompt_rule(2.7, warn, span_s=1.6) is warn  # older than the window
+    state.note_rule(3.0, warn)
+    assert state.prompt_rule(3.1, brake, span_s=1.6) is brake  # the present is worse
+    state.note_rule(4.0, brake)
+    state.observe(4.0, None)
+    state.observe(0.0, None)  # time went back: a new episode forgets it
+    assert state.prompt_rule(0.1, calm, span_s=1.6) is calm
