@@ -86,6 +86,8 @@ MLLM_CLIENT_SLACK_S = 0.25  # [s] past the MLLM's own deadline (it answers 504) 
 
 
 INLINE_DIGEST_BYTES = 64 * 1024  # smaller inputs are hashed inline; larger ones on a thread
+LATE_WAKE = 1.5  # a rule timeout read this many times its length late: this process was
+# starved of CPU (its timer fired late), which says nothing of the rule service
 
 
 def input_digest(scene_json: bytes, frame: str | None) -> str:
@@ -309,8 +311,11 @@ class DecideService:
                                                    timeout_s=timeout, on_sent=on_sent)
             except (UpstreamError, TimeoutError) as exc:
                 outcome = exc.kind if isinstance(exc, UpstreamError) else "timeout"
-                if outcome == "timeout" and timeout < s.rule_timeout_ms / 1e3:
-                    self.rule_breaker.release()  # the budget, not the service, was short
+                if outcome == "timeout" and (timeout < s.rule_timeout_ms / 1e3
+                                             or self._clock() - t > LATE_WAKE * timeout):
+                    # the budget was short, or this process woke long after its own timer
+                    # (a starved CPU): neither says the rule service is sick
+                    self.rule_breaker.release()
                 else:
                     self.rule_breaker.record_failure()
             else:

@@ -461,3 +461,37 @@ def test_a_brake_raised_during_a_call_is_the_next_calls_prompt() -> None:
         assert mllm.requests[-1].aeb_prompt == "Initial decision: early_warning."
         await svc.aclose()
     run(body)
+
+
+class StarvedRule(FakeRule):
+    """A rule client on a starved CPU: this process is off the CPU past its call's timeout
+    (a blocking sleep holds the event loop), then the timer fires, late."""
+
+    async def assess(self, scene: Any, *, scene_json: bytes | None = None, timeout_s: float,
+                     on_sent: Callable[[], object] | None = None) -> Any:
+        self.calls += 1
+        async with asyncio.timeout(timeout_s):
+            time.sleep(2 * timeout_s)  # the loop is held: no timer can fire meanwhile
+            await asyncio.sleep(1.0)
+        raise AssertionError("unreachable: the timeout fires at the await")
+
+
+def test_a_starved_cpu_does_not_open_the_rule_breaker() -> None:
+    """Timeouts the gateway read late (its own timer fired long after it was due) say the
+    CPU was starved, not that the rule service is sick; timeouts read on time open it."""
+    async def body() -> None:
+        starved = StarvedRule(rule_decision("normal"))
+        svc = service(rule=starved, mllm=None)
+        for i in range(5):
+            out = await svc.decide(request("car", i * 0.1, ahead_m=15.0, budget_ms=200))
+            assert out.fallback_reason == FallbackReason.RULE_SERVICE_UNAVAILABLE
+            assert out.action == "emergency_braking"  # the in-process decision
+        assert starved.calls == 5 and svc.rule_breaker.state == 0  # still closed
+        await svc.aclose()
+        slow = FakeRule(rule_decision("normal"), delay_s=1.0)  # late, on time
+        svc = service(rule=slow, mllm=None)
+        for i in range(3):
+            await svc.decide(request("car", i * 0.1, budget_ms=200))
+        assert svc.rule_breaker.state == 2  # open
+        await svc.aclose()
+    run(body)
