@@ -74,11 +74,12 @@ class ArbitrationConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    hard_brake_floor_s: float = Field(1.0, ge=0,
+    hard_brake_floor_s: float = Field(0.0, ge=0,
                                       description="[s] a rule emergency brake with contact at "
                                       "most this far ahead stands whatever the MLLM says (its "
-                                      "view is older than its latency); 0: the paper's pure "
-                                      "behaviour")
+                                      "view is older than its latency); 0: none, the paper's "
+                                      "behaviour (a verdict still lowers only a brake it was "
+                                      "shown)")
     mllm_fresh_s: float = Field(3.0, gt=0,
                                 description="[s] a verdict applies while the stream clock is at "
                                 "most this past its window's newest frame: one trigger "

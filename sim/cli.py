@@ -43,7 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hard-brake-floor", "--hard-brake-floor-s", dest="hard_brake_floor",
                         type=float, default=None,
                         help="[s] in-process arbitration's safety floor (default: the gateway's "
-                        "hard_brake_floor_s, 1.0; 0: the paper's pure behaviour); "
+                        "hard_brake_floor_s, 0: none, the paper's behaviour); "
                         "--hard-brake-floor-s, the gateway's name, is the same flag")
     parser.add_argument("--brake-threshold", type=float, default=None,
                         help="in-process: the MLLM brakes when its braking head reaches this "

@@ -21,6 +21,7 @@ from gateway.config import GatewaySettings
 from proto import Action, Source
 
 N, W, E = "normal", "early_warning", "emergency_braking"
+FLOOR = ArbitrationConfig(hard_brake_floor_s=1.0)  # a safety floor of 1.0 s
 
 
 def agreeing(action: str) -> float:
@@ -58,7 +59,7 @@ TABLE = [
 def test_table(rule_action: str, ttc: float | None, mllm_action: str, final: str,
                source: Source) -> None:
     p = agreeing(mllm_action)
-    out = arbitrate(rule_decision(rule_action, ttc), verdict(mllm_action, p))
+    out = arbitrate(rule_decision(rule_action, ttc), verdict(mllm_action, p), config=FLOOR)
     assert out.action == final
     assert out.source == source
     assert out.brake is (final == E)
@@ -88,7 +89,7 @@ def test_floor_zero_is_the_papers_pure_behaviour() -> None:
 def test_floor_uses_the_infraction_time_without_a_ttc() -> None:
     decision = rule_decision(E, None).model_copy(
         update={"reason": rule_decision(E, 0.5).reason})
-    assert arbitrate(decision, verdict(N)).action == E
+    assert arbitrate(decision, verdict(N), config=FLOOR).action == E
 
 
 def test_cached_verdict_says_so() -> None:
@@ -152,7 +153,7 @@ def test_the_newest_verdict_that_judged_the_rules_action_may_lower_it() -> None:
     # only when the newest may not lower it for that reason
     final, used = arbitrate_with(rule, verdict(E, judged=W), older)
     assert (final.action, final.source, used.judged_action) == (E, Source.MLLM, Action(W))
-    final, used = arbitrate_with(rule_decision(E, 0.8), newest, older)  # the safety floor
+    final, used = arbitrate_with(rule_decision(E, 0.8), newest, older, config=FLOOR)
     assert (final.action, final.unused, used) == (E, "safety_floor", newest)
 
 
@@ -271,7 +272,7 @@ def test_a_split_verdict_never_lowers_the_rule() -> None:
 
 
 def test_head_brakes_confirms_a_rule_brake_under_the_floor() -> None:
-    out = arbitrate(rule_decision(E, 0.8), verdict(N, 0.9))
+    out = arbitrate(rule_decision(E, 0.8), verdict(N, 0.9), config=FLOOR)
     assert (out.action, out.source, out.basis) == (E, Source.MLLM, Basis.HEAD_BRAKES)
     assert "confirms" in out.reason and "answer's normal" in out.reason
 

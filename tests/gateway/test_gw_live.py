@@ -68,8 +68,9 @@ def urls(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, str]]:
                                      ("gw_dead_rule", f"http://127.0.0.1:{dead_rule_port}",
                                       mllm["healthy"])):
         port = free_port()
+        floor = ("--hard-brake-floor-s", "1.0") if name == "gw_normal" else ()
         out[name] = cluster.start(gateway_args(port, rule_url, mllm_url, logs / f"{name}.jsonl",
-                                               "--breaker-reset-s", "60"), port)
+                                               "--breaker-reset-s", "60", *floor), port)
     try:
         cluster.wait()
         yield out
@@ -108,7 +109,7 @@ def test_normal_path(urls: dict[str, str]) -> None:
         assert (clear["action"], clear["source"], clear["brake_signal"]) == ("early_warning",
                                                                              "mllm", 0.3)
         assert clear["fallback_reason"] is None and clear["mllm"]["model"] == "fake-mllm"
-        # rule emergency brake with contact in 1.04 s > the 1.0 s floor: de-escalated
+        # rule emergency brake with contact in 1.04 s > this gateway's 1.0 s floor: lowered
         truck, _ = post(client, gw, decide_body("n-2", 0.0, ahead_m=15.0, budget_ms=1000))
         assert truck["rule"]["action"] == "emergency_braking"
         assert (truck["action"], truck["brake"], truck["source"]) == ("early_warning", False,

@@ -387,7 +387,7 @@ def test_the_record_says_which_verdict_was_used_and_why_not(tmp_path: Path) -> N
     async def body() -> list[dict]:
         path = tmp_path / "d.jsonl"
         rule, mllm = FakeRule(), FakeMllm("normal", p=0.2)
-        svc = DecideService(GatewaySettings(log_path=None), rule=rule,
+        svc = DecideService(GatewaySettings(log_path=None, hard_brake_floor_s=1.0), rule=rule,
                             local_rule=LocalRuleClient(), mllm=mllm, log=DecisionLog(path))
         outs = [await svc.decide(request(0.0)),  # a call: the fresh verdict decides
                 await svc.decide(request(0.2))]  # not due: the cached verdict decides
@@ -436,7 +436,8 @@ EB, NORMAL = Action.EMERGENCY_BRAKING, Action.NORMAL
 @pytest.mark.parametrize(("rule", "answer", "p", "verdict", "config", "why", "words"), [
     ("normal", "normal", 0.1, {}, {}, None, "confirms"),
     ("normal", "normal", 0.1, {"age_s": 5.0}, {}, "stale", "stale"),
-    (("emergency_braking", 0.5), "normal", 0.1, {}, {}, "safety_floor", "safety floor"),
+    (("emergency_braking", 0.5), "normal", 0.1, {}, {"hard_brake_floor_s": 1.0}, "safety_floor",
+     "safety floor"),
     ("normal", "emergency_braking", 0.9, {}, {"allow_escalation": False},
      "escalation_disabled", "escalation to emergency_braking disabled"),
     (("early_warning", 2.5), "normal", 0.1, {}, {"allow_deescalation": False},

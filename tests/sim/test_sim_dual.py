@@ -44,6 +44,18 @@ class ScriptedMllm:
         return answer(self.action, self.p)
 
 
+class EchoMllm:
+    """Answers the action its AEB-Prompt states (what the shipped model mostly does)."""
+
+    WORDS = {"I decide to brake": proto.Action.EMERGENCY_BRAKING,
+             "I decide to give an early warning": proto.Action.EARLY_WARNING}
+
+    def __call__(self, request: proto.InferRequest) -> proto.InferResponse:
+        said = next((a for w, a in self.WORDS.items() if w in (request.aeb_prompt or "")),
+                    proto.Action.NORMAL)
+        return answer(said, 0.95 if said is proto.Action.EMERGENCY_BRAKING else 0.05)
+
+
 class Recording(DualDecider):
     """A DualDecider that keeps what the gateway's service answered."""
 
@@ -77,10 +89,11 @@ def test_a_verdict_of_normal_filters_the_phantom_pedestrian() -> None:
 
 
 def test_the_safety_floor_still_brakes_for_the_phantom() -> None:
-    """With the gateway's default floor (1.0 s) a rule emergency brake close to contact
-    stands over the MLLM's normal, so the phantom still brakes the car, in bursts."""
+    """With a safety floor (1.0 s) a rule emergency brake close to contact stands over the
+    MLLM's normal, so the phantom still brakes the car, in bursts."""
     mllm = ScriptedMllm(proto.Action.NORMAL, 0.05)
-    dual = scenario_metrics(run(DualDecider(mllm, mllm_latency_s=0.0)))
+    floored = DualDecider(mllm, settings=sim_settings(hard_brake_floor_s=1.0), mllm_latency_s=0.0)
+    dual = scenario_metrics(run(floored))
     assert dual["needless_brakes"] >= 1
     assert dual["decisions_by_source"].get("rule", 0) >= 1
 
@@ -289,3 +302,18 @@ def test_the_cli_sets_the_in_process_gateways_settings(monkeypatch: pytest.Monke
     named = in_process_settings(parse("--mllm-interval-s", "5", "--hard-brake-floor-s", "2"))
     # the gateway's names
     assert (named.mllm_interval_s, named.arbitration.hard_brake_floor_s) == (5.0, 2.0)
+
+
+def test_an_echoed_brake_ends_with_the_rules_own() -> None:
+    """The occluded pedestrian at 40 km/h: an MLLM that repeats the rule's prompt brakes
+    exactly as long as the rule: its echo of the brake does not hold the stopped car for the
+    verdict's freshness (`escalate_echoes` lets it: three times the braking)."""
+    scenario = next(s for s in paper_suite() if s.name == "paper-occluded-pedestrian-40kmh")
+    rule = scenario_metrics(run_scenario(scenario, RuleDecider(), SMALL, "rule"))
+    echo = scenario_metrics(run(DualDecider(EchoMllm(), mllm_latency_s=0.68), scenario))
+    assert rule["success"] and echo["success"] and not echo["collided"]
+    assert echo["decisions_by_action"] == rule["decisions_by_action"]
+    held = DualDecider(EchoMllm(), settings=sim_settings(escalate_echoes=True),
+                       mllm_latency_s=0.68)
+    braked = scenario_metrics(run(held, scenario))["decisions_by_action"]["emergency_braking"]
+    assert braked >= 2 * rule["decisions_by_action"]["emergency_braking"]
