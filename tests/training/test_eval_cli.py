@@ -272,3 +272,15 @@ def test_model_form_bad_input_exits_2(tiny_dir: Path, tmp_path: Path, capsys) ->
     assert eval_cli("--model", tmp_path / "no-model", "--data", data, "--out", tmp_path / "o",
                     "--no-progress") == 2
     assert "model directory not found" in capsys.readouterr().err
+
+
+def test_without_model_or_predictions_the_default_model_runs(tmp_path: Path) -> None:
+    from services.mllm_aeb.config import default_model_dir
+
+    samples = make_samples([EB, N], [EB, N], frames=2)
+    data = write_data(tmp_path / "d" / "test.json", samples, with_frames=True, size=40)
+    out = tmp_path / "out"
+    assert eval_cli("--data", data, "--out", out, "--mode", "decision", "--limit", "1",
+                    "--max-new-tokens", "4", "--baselines", "none", "--no-progress") == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["source"]["path"] == str(default_model_dir()) and report["n"] == 1

@@ -1,6 +1,6 @@
 """`dual-aeb eval`: the paper's open-loop metrics for a model directory or a predictions file.
 
-    dual-aeb eval --model DIR --data DIR/test.json --out OUT [--mode full|decision]
+    dual-aeb eval [--model DIR] --data DIR/test.json --out OUT [--mode full|decision]
                   [--limit N] [--threshold 0.5] [--batch-size B]
     dual-aeb eval --predictions PRED.json --data DIR/test.json --out OUT
 
@@ -47,9 +47,10 @@ def _positive(text: str) -> int:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    what = parser.add_mutually_exclusive_group(required=True)
+    what = parser.add_mutually_exclusive_group()
     what.add_argument("--model", type=Path, metavar="DIR",
-                      help="a model directory (`dual-aeb build-tiny-model` or a checkpoint)")
+                      help="a model directory (a checkpoint, `dual-aeb build-tiny-model`'s); "
+                      "default, without --predictions: the MLLM service's default model")
     what.add_argument("--predictions", type=Path, metavar="PRED.json",
                       help="score a predictions file (JSON array of {id, answers, "
                       "brake_probability}) instead of running a model")
@@ -155,9 +156,12 @@ def _run(args: argparse.Namespace) -> int:
     else:
         samples = all_samples[:args.limit]
         missing = 0
+        from services.mllm_aeb.config import default_model_dir
+
         from .predict import load_model, predict
 
-        runner, settings = load_model(args.model, device=args.device, dtype=args.dtype,
+        model_dir = args.model if args.model is not None else default_model_dir()
+        runner, settings = load_model(model_dir, device=args.device, dtype=args.dtype,
                                       max_new_tokens=args.max_new_tokens,
                                       torch_threads=args.torch_threads)
         preds = predict(runner, settings, samples, data_path, mode=Mode(args.mode),
@@ -165,7 +169,7 @@ def _run(args: argparse.Namespace) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
         dump_predictions(preds, args.out / "predictions.json")
         method = runner.name
-        source = {"kind": "model", "path": str(args.model), "mode": args.mode}
+        source = {"kind": "model", "path": str(model_dir), "mode": args.mode}
 
     wanted_text = any(p.answers.model_dump(exclude_none=True) for p in preds)
     status = ensure_wordnet() if wanted_text else None
