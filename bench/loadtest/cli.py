@@ -252,7 +252,7 @@ class _Progress:
 
 
 def _run_count(n: int, args: argparse.Namespace, urls: dict, pids: dict, scenery, layouts,
-               run_id: str, replicas: list[dict], proxies: list[str]) -> dict:
+               run_id: str, replicas: list[dict]) -> dict:
     import asyncio
 
     from .client import Load, drive
@@ -270,8 +270,8 @@ def _run_count(n: int, args: argparse.Namespace, urls: dict, pids: dict, scenery
     stats, warmup = RunStats(args.budget_ms, KINDS), RunStats(args.budget_ms, KINDS)
     targets = [Target(name, urls.get(name), pids.get(name))
                for name in ("gateway", "rule", *(r["service"] for r in replicas))]
-    targets += [Target(name, None, pids[name]) for name in proxies  # their own share of CPU
-                if pids.get(name) is not None]
+    targets += [Target(name, None, pids[name])  # the profile proxies' own share of CPU
+                for name in profile_service_names(len(replicas)) if pids.get(name) is not None]
     targets.append(Target("loadtest", None, os.getpid()))
     progress = _Progress(not args.no_progress, load.requests, f"{n} streams", "req")
 
@@ -319,7 +319,7 @@ def _event_loop(main):
 
 
 def _measure(args: argparse.Namespace, counts: list[int], urls: dict, pids: dict,
-             target: dict, profile: dict | None, proxies: list[str]) -> dict:
+             target: dict, profile: dict | None) -> dict:
     import gc
     import time
 
@@ -348,7 +348,7 @@ def _measure(args: argparse.Namespace, counts: list[int], urls: dict, pids: dict
             time.sleep(args.settle_s)
         runs.append(_run_count(n, args, urls, pids, scenery, layouts,
                                f"{base}-{n}" if len(counts) > 1 else base,
-                               target["mllm_replicas"], proxies))
+                               target["mllm_replicas"]))
     machine["load_after"] = round(os.getloadavg()[0], 2)
     machine["description"] = (f"{machine['cpu']}, {machine['arch']}, {machine['cores']} cores, "
                               f"Python {machine['python']}, load average "
@@ -426,15 +426,12 @@ def run(args: argparse.Namespace) -> int:
                 print(f"{PROG}: --start-stack: {exc}", file=sys.stderr)
                 return 1
         try:
-            proxies: list[str] = []
             if stack is not None:
                 replicas = _replicas(list(stack.mllms) or [None],  # none: as unseen
                                      list(stack.mllm_upstreams) or [None])
                 urls = {"gateway": stack.gateway, "rule": stack.rule,
                         **{r["service"]: r["url"] for r in replicas}}
                 pids = {name: stack.pid(name) for name in stack.procs}
-                if args.mllm_profile:
-                    proxies = profile_service_names(len(replicas))
                 target = {"gateway": stack.gateway, "rule": stack.rule,
                           "mllm": _joined(stack.mllms), "mllm_replicas": replicas,
                           "stack": "started by the load test on this machine",
@@ -447,7 +444,7 @@ def run(args: argparse.Namespace) -> int:
                 p = PROFILES[args.mllm_profile]
                 profile = {"name": p.name, "device": p.device, "decision_s": p.decision_s,
                            "full_s": p.full_s, "label": p.label()}
-            report = _measure(args, counts, urls, pids, target, profile, proxies)
+            report = _measure(args, counts, urls, pids, target, profile)
         finally:
             if stack is not None:
                 stack.stop()
@@ -482,6 +479,14 @@ def _replicas(services: list[str | None], gateway_urls: list[str | None]) -> lis
             for i, url in enumerate(services)]
 
 
+def _watched(url: str, service: str, flag: str, *, required: bool) -> str | None:
+    """`url` if a service answers there, else None (said on stderr; an error if required)."""
+    if _reachable(url, flag, required=required):
+        return url
+    print(f"{PROG}: no {service} service at {url} (not watched; give {flag})", file=sys.stderr)
+    return None
+
+
 def _external(args: argparse.Namespace) -> tuple[dict, dict]:
     """URLs of services someone else started; the gateway must answer, the others are
     watched when they do (an explicit URL that does not is an error). Several
@@ -490,21 +495,10 @@ def _external(args: argparse.Namespace) -> tuple[dict, dict]:
     _reachable(gateway, "--url", required=True)
     urls = {"gateway": gateway}
     rule = (args.rule_url or _beside(gateway, RULE_PORT)).rstrip("/")
-    if _reachable(rule, "--rule-url", required=args.rule_url is not None):
-        urls["rule"] = rule
-    else:
-        print(f"{PROG}: no rule service at {rule} (not watched; give --rule-url)",
-              file=sys.stderr)
-        urls["rule"] = None
+    urls["rule"] = _watched(rule, "rule", "--rule-url", required=args.rule_url is not None)
     given = [url.rstrip("/") for url in args.mllm_url or [] if url]
-    mllms: list[str | None] = []
-    for url in given or [_beside(gateway, MLLM_PORT)]:
-        if _reachable(url, "--mllm-url", required=bool(given)):
-            mllms.append(url)
-        else:
-            print(f"{PROG}: no mllm service at {url} (not watched; give --mllm-url)",
-                  file=sys.stderr)
-            mllms.append(None)
+    mllms = [_watched(url, "mllm", "--mllm-url", required=bool(given))
+             for url in given or [_beside(gateway, MLLM_PORT)]]
     replicas = _replicas(mllms, mllms)
     urls.update({r["service"]: r["url"] for r in replicas})
     target = {"gateway": gateway, "rule": urls["rule"], "mllm": _joined(mllms),

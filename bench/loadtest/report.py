@@ -192,7 +192,7 @@ def _counter(services: dict, service: str, name: str) -> str:
     counters = services[service].get("counters", {})
     found = {k[len(name):].strip("{}") or "total": v for k, v in counters.items()
              if k.split("{")[0] == name}
-    return ", ".join(f"{k} {v:g}" for k, v in found.items()) or "0"
+    return _calls_cell(found)
 
 
 def _several(run: dict) -> bool:

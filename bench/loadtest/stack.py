@@ -127,8 +127,8 @@ def start_stack(log_dir: Path, *, mllm: str, profile: str | None, fake_delay_s: 
     stack = Stack(gateway=urls["gateway"], rule=urls["rule"], mllms=tuple(services),
                   mllm_upstreams=tuple(upstreams))
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    mllm_names = set(mllm_service_names(replicas))
-    first_mllm = mllm_service_names(replicas)[0]
+    names = mllm_service_names(replicas)
+    mllm_names, first_mllm = set(names), names[0]
 
     def ready(names: list[str]) -> None:
         for name in names:
