@@ -72,10 +72,10 @@ def worker_app() -> Callable:
     from .metrics import MULTIPROC_ENV
 
     settings = RuleServiceSettings.model_validate_json(os.environ[WORKER_SETTINGS_ENV])
-    metrics_dir = os.environ.get(MULTIPROC_ENV)
-    if metrics_dir:
+    metrics_dir = os.environ.get(MULTIPROC_ENV) or None
+    if metrics_dir is not None:
         atexit.register(multiprocess.mark_process_dead, os.getpid(), metrics_dir)
-    app = guarded(create_app(settings, metrics_dir=metrics_dir or None), settings.connections,
+    app = guarded(create_app(settings, metrics_dir=metrics_dir), settings.connections,
                   service="rule", host=settings.host)
     _freeze()
     return app
