@@ -29,7 +29,8 @@ before it is restarted. `up` watches exits, not health: a child that hangs is no
 
 The MLLM service runs `--mllm-nice` (10) steps below the others' CPU priority: on one
 machine's shared CPU its seconds of compute must not starve the rule service and the
-gateway, whose answers are due within milliseconds.
+gateway, whose answers are due within milliseconds. Each child has a session of its own, so
+where the kernel groups CPU time by session (autogroup) the child's session is lowered too.
 """
 
 from __future__ import annotations
@@ -54,8 +55,8 @@ from services.rule_aeb.config import RuleConfig
 
 __all__ = ["CURL_BODY", "MLLM_NICE", "RESTART_INITIAL_S", "RESTART_MAX_S", "RESTART_RESET_S",
            "UNTRAINED_MLLM_FLOOR_S", "Backoff", "ChildSpec", "StartFailed", "Supervisor",
-           "add_arguments", "child_setup", "describe_exit", "niceness", "run", "spawn",
-           "untrained_floor_flags"]
+           "add_arguments", "child_setup", "describe_exit", "lower_autogroup", "niceness", "run",
+           "spawn", "untrained_floor_flags"]
 
 PLAN = [{"t": 0.5 * i, "x": 5.0 * i, "y": 0.0} for i in range(1, 7)]
 CURL_BODY = {"stream_id": "car-1", "timestamp": 0.0, "budget_ms": 50, "scene": {
@@ -72,6 +73,8 @@ UNTRAINED_MLLM_FLOOR_S: float = RuleConfig.model_fields["emergency_time"].defaul
 FLOOR_ENV = "DUAL_AEB_GATEWAY_HARD_BRAKE_FLOOR_S"
 # niceness added to the MLLM child: its seconds of compute yield to the millisecond path
 MLLM_NICE = 10
+# a session's scheduling group and its niceness (Linux with CONFIG_SCHED_AUTOGROUP)
+AUTOGROUP_PATH = "/proc/self/autogroup"
 # [s] the restart backoff: the first delay, its cap, and how long a restarted child must stay
 # ready before its next death waits the first delay again (the flags' defaults)
 RESTART_INITIAL_S = 0.5
@@ -353,7 +356,22 @@ def child_setup(nice: int) -> None:  # pragma: no cover - in the child, fork to 
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG: die with `up`, even after kill -9
     if nice:
-        os.nice(nice)  # before exec: every thread the service starts inherits it
+        lower_autogroup(os.nice(nice))  # before exec: every thread the service starts inherits it
+
+
+def lower_autogroup(nice: int) -> None:  # pragma: no cover - in the child, fork to exec
+    """Set the niceness of the calling process's session as a whole (Linux autogroup).
+
+    Where the kernel schedules by autogroup (`/proc/sys/kernel/sched_autogroup_enabled`, on
+    by default in most distributions' kernels), CPU time is shared between sessions first
+    and a process's own niceness ranks it only within its session. Every child runs in a
+    session of its own (see `spawn`), so its niceness alone would leave it an equal share
+    beside the rule service and the gateway; the session's niceness is what lowers it
+    (sched(7), "The autogroup feature"). Without autogroup support there is no such file,
+    and the process's niceness is what counts.
+    """
+    with contextlib.suppress(OSError), open(AUTOGROUP_PATH, "w") as group:
+        group.write(str(nice))
 
 
 def spawn(command: list[str], *, nice: int = 0) -> subprocess.Popen:
