@@ -24,6 +24,7 @@ from starlette.types import Receive, Scope, Send
 from proto import DecideRequest, DecideResponse, Scene
 from services.common import ServiceError, install_common, parse_body
 from services.common.docs import install_docs
+from services.common.fastpath import FastPathApp
 from services.common.guard import HostOriginGuard
 from services.common.openapi import body_schema, error_responses
 
@@ -50,12 +51,9 @@ WARM_UP_SCENE = Scene.model_validate({
 })
 
 
-class _GatewayApp(FastAPI):
-    """FastAPI with `DecideFastPath` in front of all of it: a well-formed /v1/decide request
-    skips FastAPI's own per-request work too (its telemetry check, ~5 us hot, and Starlette's
-    error middleware; an exception there still becomes a 500: uvicorn answers it)."""
+class _GatewayApp(FastPathApp):
+    """The gateway's app: the Host / Origin guard in front of the fast path and FastAPI."""
 
-    fast_path: DecideFastPath | None = None
     guard: HostOriginGuard | None = None
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
@@ -64,13 +62,6 @@ class _GatewayApp(FastAPI):
             if refusal is not None:
                 await self.guard.refuse(send, *refusal)
                 return
-        if self.fast_path is None:
-            await super().__call__(scope, receive, send)
-        else:
-            await self.fast_path(scope, receive, send)
-
-    async def call_fastapi(self, scope: Scope, receive: Receive, send: Send) -> None:
-        """FastAPI itself: where the fast path sends everything it does not answer."""
         await super().__call__(scope, receive, send)
 
 

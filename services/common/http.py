@@ -36,7 +36,7 @@ from starlette.requests import ClientDisconnect
 from proto import Limits
 
 __all__ = ["BodyTooLarge", "ServiceError", "UnsupportedMediaType", "check_content_type",
-           "install_common", "is_json", "parse_body", "reject_duplicate_keys"]
+           "install_common", "is_json", "parse_body", "reject_duplicate_keys", "validate_body"]
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -128,7 +128,12 @@ async def parse_body(request: Request, model: type[M], limits: Limits, max_body_
         if size > max_body_bytes:
             raise BodyTooLarge(f"body exceeds the limit of {max_body_bytes} bytes")
         chunks.append(chunk)
-    body = b"".join(chunks)
+    return validate_body(b"".join(chunks), model, limits)
+
+
+def validate_body(body: bytes, model: type[M], limits: Limits) -> M:
+    """`body` validated as `model` under `limits`, a key given twice refused; raises
+    pydantic's ValidationError (422). What every route and fast path parses with."""
     parsed = model.model_validate_json(body, context={"limits": limits})
     reject_duplicate_keys(body, model.__name__)
     return parsed

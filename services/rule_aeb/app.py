@@ -1,20 +1,37 @@
 """The rule service's HTTP shell: `POST /v1/assess` over the pure core.
 
 The core runs on the event loop: one assessment is a fraction of a millisecond and bounded
-by the list caps, so a thread hop would cost more than it saves.
+by the list caps, so a thread hop would cost more than it saves. A well-formed body is
+answered by a fast path in front of FastAPI (`services.common.fastpath`); the route answers
+the rest (413 / 415 / 422) and documents the endpoint. Both decide through `answer`.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
-from fastapi import FastAPI, Request
+from fastapi import Request
 from fastapi.responses import Response
 from prometheus_client import CollectorRegistry, Counter, Histogram
+from pydantic import ValidationError
+from starlette.types import Send
 
-from proto import Action, Agent, Category, Ego, PlanPoint, PredictedPose, RuleDecision, Scene
+from proto import (
+    Action,
+    Agent,
+    Category,
+    Ego,
+    Limits,
+    PlanPoint,
+    PredictedPose,
+    RuleDecision,
+    Scene,
+)
 from services.common import install_common, parse_body
 from services.common.docs import install_docs
+from services.common.fastpath import FastPathApp, JsonFastPath, Scope, send_json_body
+from services.common.http import validate_body
 from services.common.metrics import add_process_metrics
 from services.common.openapi import body_schema, error_responses
 
@@ -37,8 +54,26 @@ def _warm_up(settings: RuleServiceSettings) -> None:
     assess(scene, settings.core)
 
 
+class _AssessFastPath(JsonFastPath):
+    """`POST /v1/assess` with a body that validates: `answer(scene, received_at)`."""
+
+    def __init__(self, app: Callable, *, answer: Callable[[Scene, float], bytes],
+                 limits: Limits, max_body_bytes: int) -> None:
+        super().__init__(app, path="/v1/assess", max_body_bytes=max_body_bytes)
+        self._answer = answer
+        self._limits = limits
+
+    async def answer(self, scope: Scope, body: bytes, received_at: float, send: Send) -> bool:
+        try:
+            scene = validate_body(body, Scene, self._limits)
+        except ValidationError:
+            return False  # the route names the field
+        await send_json_body(send, self._answer(scene, received_at))
+        return True
+
+
 def create_app(settings: RuleServiceSettings | None = None, *,
-               metrics_dir: str | None = None) -> FastAPI:
+               metrics_dir: str | None = None) -> FastPathApp:
     """The rule service. `metrics_dir`, in each worker of a multi-worker service: the
     workers' shared metrics directory, so that /metrics sums over them (`.metrics`);
     without it the process's own registry (and its CPU and memory) is exported."""
@@ -59,12 +94,24 @@ def create_app(settings: RuleServiceSettings | None = None, *,
     for action in Action:
         decisions.labels(action.value)
 
+    def answer(scene: Scene, start: float) -> bytes:
+        """The decision on `scene` as the answer's body, observed in the metrics (`start`:
+        when the request's body began to be read)."""
+        decision = assess(scene, settings.core)
+        compute.observe(decision.compute_ms / 1e3)
+        decisions.labels(decision.action.value).inc()
+        body = decision.model_dump_json().encode()
+        request_time.observe(time.perf_counter() - start)
+        return body
+
     _warm_up(settings)
-    app = FastAPI(title="Dual-AEB rule service", version="0.1.0",
-                  description="Rule-based AEB (the quick path): Algorithm 1 of Dual-AEB.",
-                  docs_url=None, redoc_url=None)
+    app = FastPathApp(title="Dual-AEB rule service", version="0.1.0",
+                      description="Rule-based AEB (the quick path): Algorithm 1 of Dual-AEB.",
+                      docs_url=None, redoc_url=None)
     install_common(app, registry=registry, ready=lambda: True)
     install_docs(app)
+    app.fast_path = _AssessFastPath(app.call_fastapi, answer=answer, limits=settings.limits,
+                                    max_body_bytes=settings.max_body_bytes)
 
     @app.post("/v1/assess", response_model=RuleDecision,
               openapi_extra=body_schema(app, Scene),
@@ -72,11 +119,6 @@ def create_app(settings: RuleServiceSettings | None = None, *,
     async def assess_route(request: Request) -> Response:
         start = time.perf_counter()
         scene = await parse_body(request, Scene, settings.limits, settings.max_body_bytes)
-        decision = assess(scene, settings.core)
-        compute.observe(decision.compute_ms / 1e3)
-        decisions.labels(decision.action.value).inc()
-        body = decision.model_dump_json()
-        request_time.observe(time.perf_counter() - start)
-        return Response(content=body, media_type="application/json")
+        return Response(content=answer(scene, start), media_type="application/json")
 
     return app

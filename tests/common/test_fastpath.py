@@ -1,0 +1,83 @@
+"""`services.common.fastpath`: what the fast path answers, and what it hands on intact."""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Any
+
+import pytest
+
+from services.common.fastpath import JsonFastPath, send_json_body
+
+MAX = 64
+OK = b'{"ok":true}'
+
+
+class _Inner:
+    """The app behind the fast path: records each request and the body it could read."""
+
+    def __init__(self) -> None:
+        self.seen: list[tuple[str, bytes]] = []
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        body, more = b"", True
+        while more:
+            message = await receive()
+            body += message.get("body", b"")
+            more = message.get("more_body", False)
+        self.seen.append((scope["path"], body))
+        await send_json_body(send, b'{"from":"app"}')
+
+
+class _EchoOk(JsonFastPath):
+    """Answers `{"ok":true}` bodies, declines every other."""
+
+    async def answer(self, scope: Any, body: bytes, received_at: float, send: Any) -> bool:
+        if body != OK:
+            return False
+        await send_json_body(send, b'{"from":"fast"}')
+        return True
+
+
+def _call(app: Any, *, path: str = "/v1/x", method: str = "POST",
+          content_type: bytes | None = b"application/json",
+          chunks: tuple[bytes, ...] = (OK,)) -> tuple[int, bytes]:
+    scope = {"type": "http", "path": path, "method": method,
+             "headers": [] if content_type is None else [(b"content-type", content_type)]}
+    pending = [{"type": "http.request", "body": c, "more_body": i < len(chunks) - 1}
+               for i, c in enumerate(chunks)]
+    sent: list[dict] = []
+
+    async def receive() -> dict:
+        return pending.pop(0) if pending else {"type": "http.disconnect"}
+
+    async def send(message: dict) -> None:
+        sent.append(message)
+
+    asyncio.run(app(scope, receive, send))
+    return sent[0]["status"], b"".join(m.get("body", b"") for m in sent[1:])
+
+
+def test_a_body_it_answers_never_reaches_the_app() -> None:
+    inner = _Inner()
+    fast = _EchoOk(inner, path="/v1/x", max_body_bytes=MAX)
+    assert _call(fast, chunks=(OK[:4], OK[4:])) == (200, b'{"from":"fast"}')
+    assert inner.seen == []
+
+
+@pytest.mark.parametrize("chunks", [(b'{"ok":false}',), (b'{"ok":', b"false}"),
+                                    (b"x" * 40, b"y" * 40, b"z" * 40)])  # the last: over MAX
+def test_a_declined_or_oversized_body_reaches_the_app_whole(chunks: tuple[bytes, ...]) -> None:
+    inner = _Inner()
+    fast = _EchoOk(inner, path="/v1/x", max_body_bytes=MAX)
+    assert _call(fast, chunks=chunks) == (200, b'{"from":"app"}')
+    assert inner.seen == [("/v1/x", b"".join(chunks))]
+
+
+@pytest.mark.parametrize("call", [{"path": "/v1/y"}, {"method": "PUT"},
+                                  {"content_type": b"text/plain"}, {"content_type": None}])
+def test_other_routes_methods_and_media_types_go_to_the_app(call: dict) -> None:
+    inner = _Inner()
+    fast = _EchoOk(inner, path="/v1/x", max_body_bytes=MAX)
+    assert _call(fast, **call) == (200, b'{"from":"app"}')
+    assert inner.seen == [(call.get("path", "/v1/x"), OK)]

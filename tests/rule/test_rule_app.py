@@ -1,0 +1,52 @@
+"""The rule service's app in process: its fast path and its FastAPI route agree."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+import httpx
+from rule_scenes import CONTRACT_EXAMPLE
+
+
+def test_the_rule_fast_path_answers_as_the_route_does_and_counts_it() -> None:
+    """The same decision through the fast path and through FastAPI's route; both counted;
+    a bad body still gets the route's 422 naming the field."""
+    from services.rule_aeb.app import create_app
+
+    app = create_app()
+    assert app.fast_path is not None
+    to_fastapi: list[str] = []
+    behind = app.fast_path.app
+
+    async def recorded(scope, receive, send) -> None:  # type: ignore[no-untyped-def]
+        to_fastapi.append(scope["path"])
+        await behind(scope, receive, send)
+
+    app.fast_path.app = recorded
+
+    async def run() -> list[httpx.Response]:
+        out = []
+        for target in (app, app.call_fastapi):
+            transport = httpx.ASGITransport(app=target)
+            async with httpx.AsyncClient(transport=transport, base_url="http://rule") as c:
+                out.append(await c.post("/v1/assess", json=CONTRACT_EXAMPLE))
+        bad = {**CONTRACT_EXAMPLE, "ego": {"speed": "fast"}}
+        async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app),
+                                     base_url="http://rule") as c:
+            out.append(await c.post("/v1/assess", json=bad))
+            out.append(await c.get("/metrics"))
+        return out
+
+    fast, route, bad, metrics = asyncio.run(run())
+    assert fast.status_code == route.status_code == 200
+    assert fast.headers["content-type"] == "application/json"
+    strip = [{k: v for k, v in json.loads(r.content).items() if k != "compute_ms"}
+             for r in (fast, route)]
+    assert strip[0] == strip[1]
+    assert to_fastapi == ["/v1/assess", "/metrics"]  # the bad body, the metrics: not the good
+    assert bad.status_code == 422
+    assert bad.json()["detail"][0]["loc"] == ["body", "ego", "speed"]
+    action = strip[0]["action"]
+    assert f'dual_aeb_rule_decisions_total{{action="{action}"}} 2.0' in metrics.text
+    assert "dual_aeb_rule_request_seconds_count 2.0" in metrics.text
