@@ -28,6 +28,11 @@
 # service, never for the MLLM, and no dependency stops it when another dies later (it
 # answers with the in-process rule and the rule decision meanwhile). Docker restarts on
 # exit, not on a failing healthcheck. Every image runs as uid 10001, not root.
+#
+# CPU priority, as `dual-aeb up` nices the MLLM: every MLLM container has a CPU weight of
+# 110 against the default 1024 of the rule service and the gateway (cgroup cpu.shares: the
+# weight of niceness 10), so that on a shared CPU its seconds of compute do not starve the
+# millisecond path.
 
 x-healthcheck: &healthcheck
   interval: 10s
@@ -52,6 +57,7 @@ x-mllm: &mllm
     test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8102/readyz', timeout=2)"]
     start_period: 300s  # the first start builds the embedded tiny model
   restart: unless-stopped
+  cpu_shares: 110
 
 services:
   rule:
@@ -123,6 +129,7 @@ services:
       test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8102/readyz', timeout=2)"]
       start_period: 600s
     restart: unless-stopped
+    cpu_shares: 110
 
   gateway:
     build:

@@ -129,6 +129,8 @@ def test_docker_compose_config_validates() -> None:
         normalised = yaml.safe_load(done.stdout)["services"]
         assert {n for n, s in normalised.items() if "healthcheck" in s} >= set(PORTS)
         assert all(s["restart"] in RESTARTS for s in normalised.values())
+        assert {n for n, s in normalised.items() if s.get("cpu_shares") == 110} \
+            == {n for n in normalised if n.startswith("mllm")}
         gateway_urls = normalised["gateway"]["environment"]["DUAL_AEB_GATEWAY_MLLM_URLS"]
         assert gateway_urls == (urls or "http://mllm:8102")
         if urls:
@@ -144,6 +146,17 @@ def instructions(text: str) -> list[tuple[str, str]]:
                                              if not line.lstrip().startswith("#")))
     return [(line.split(None, 1)[0].upper(), line.split(None, 1)[1]) for line in
             joined.splitlines() if line.strip()]
+
+
+def test_every_mllm_container_yields_the_cpu_to_the_quick_path(services: dict) -> None:
+    """As `dual-aeb up` nices the MLLM: a lower CPU weight for every MLLM container (the
+    weight of niceness 10), the default for the rule service and the gateway; and
+    `docker-compose config` keeps it."""
+    for name, service in services.items():
+        if name.startswith("mllm"):
+            assert service.get("cpu_shares") == 110, name
+        else:
+            assert "cpu_shares" not in service, name
 
 
 def test_every_service_restarts_and_the_gateway_never_waits_for_the_mllm(
