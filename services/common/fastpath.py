@@ -22,12 +22,11 @@ from typing import Any
 from fastapi import FastAPI
 from starlette.types import Receive, Send
 
-from .asgi import header
+from .asgi import Scope, header
 from .http import is_json
 
-__all__ = ["FastPathApp", "JsonFastPath", "send_json_body"]
+__all__ = ["FastPathApp", "JsonFastPath", "Scope", "send_json_body"]
 
-Scope = MutableMapping[str, Any]
 Message = MutableMapping[str, Any]
 
 
