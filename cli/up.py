@@ -55,8 +55,8 @@ from services.rule_aeb.config import RuleConfig
 
 __all__ = ["CURL_BODY", "MLLM_NICE", "RESTART_INITIAL_S", "RESTART_MAX_S", "RESTART_RESET_S",
            "UNTRAINED_MLLM_FLOOR_S", "Backoff", "ChildSpec", "StartFailed", "Supervisor",
-           "add_arguments", "child_setup", "describe_exit", "lower_autogroup", "niceness", "run",
-           "spawn", "untrained_floor_flags"]
+           "add_arguments", "child_setup", "describe_exit", "niceness", "run",
+           "set_autogroup", "spawn", "untrained_floor_flags"]
 
 PLAN = [{"t": 0.5 * i, "x": 5.0 * i, "y": 0.0} for i in range(1, 7)]
 CURL_BODY = {"stream_id": "car-1", "timestamp": 0.0, "budget_ms": 50, "scene": {
@@ -73,8 +73,11 @@ UNTRAINED_MLLM_FLOOR_S: float = RuleConfig.model_fields["emergency_time"].defaul
 FLOOR_ENV = "DUAL_AEB_GATEWAY_HARD_BRAKE_FLOOR_S"
 # niceness added to the MLLM child: its seconds of compute yield to the millisecond path
 MLLM_NICE = 10
-# a session's scheduling group and its niceness (Linux with CONFIG_SCHED_AUTOGROUP)
+# a session's scheduling group and its niceness (Linux with CONFIG_SCHED_AUTOGROUP); an
+# unprivileged write may be refused for 100 ms after anyone's last one
 AUTOGROUP_PATH = "/proc/self/autogroup"
+AUTOGROUP_TRIES = 5
+AUTOGROUP_RETRY_S = 0.11
 # [s] the restart backoff: the first delay, its cap, and how long a restarted child must stay
 # ready before its next death waits the first delay again (the flags' defaults)
 RESTART_INITIAL_S = 0.5
@@ -349,29 +352,47 @@ class Supervisor:
 
 
 def child_setup(nice: int) -> None:  # pragma: no cover - in the child, fork to exec
-    """Die with the parent (Linux), then lower the CPU priority by `nice` steps."""
+    """Die with the parent (Linux), then lower the CPU priority by `nice` steps, the
+    child's session with it (`set_autogroup`)."""
     if sys.platform.startswith("linux"):
         import ctypes
 
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG: die with `up`, even after kill -9
-    if nice:
-        lower_autogroup(os.nice(nice))  # before exec: every thread the service starts inherits it
+    niceness = os.nice(nice)  # before exec: every thread the service starts inherits it
+    if niceness:  # (a new session starts at 0)
+        set_autogroup(niceness)
 
 
-def lower_autogroup(nice: int) -> None:  # pragma: no cover - in the child, fork to exec
-    """Set the niceness of the calling process's session as a whole (Linux autogroup).
+def set_autogroup(nice: int) -> None:  # pragma: no cover - in the child, fork to exec
+    """Give the calling process's session (its Linux autogroup) the niceness `nice`.
 
     Where the kernel schedules by autogroup (`/proc/sys/kernel/sched_autogroup_enabled`, on
     by default in most distributions' kernels), CPU time is shared between sessions first
     and a process's own niceness ranks it only within its session. Every child runs in a
     session of its own (see `spawn`), so its niceness alone would leave it an equal share
-    beside the rule service and the gateway; the session's niceness is what lowers it
+    beside the others; its session's niceness, kept equal to its own, is what ranks it
     (sched(7), "The autogroup feature"). Without autogroup support there is no such file,
-    and the process's niceness is what counts.
+    and the process's niceness is what counts. An unprivileged process may set one autogroup
+    niceness per 100 ms, system-wide (EAGAIN otherwise): tried again a few times, then a
+    warning on stderr, and the child runs without it.
     """
-    with contextlib.suppress(OSError), open(AUTOGROUP_PATH, "w") as group:
-        group.write(str(nice))
+    for _ in range(AUTOGROUP_TRIES):
+        try:
+            with open(AUTOGROUP_PATH, "w") as group:
+                group.write(str(nice))
+            return
+        except FileNotFoundError:
+            return
+        except BlockingIOError:
+            time.sleep(AUTOGROUP_RETRY_S)
+        except OSError as exc:
+            error = exc
+            break
+    else:
+        error = BlockingIOError("the kernel refused it again and again")
+    os.write(2, f"dual-aeb up: could not lower the session's CPU priority to niceness "
+                f"{nice} ({error}); it shares the CPU equally with the others\n".encode())
 
 
 def spawn(command: list[str], *, nice: int = 0) -> subprocess.Popen:

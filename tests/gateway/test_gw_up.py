@@ -197,6 +197,38 @@ def test_spawn_lowers_the_childs_session_where_the_kernel_schedules_by_session()
             child.wait()
 
 
+@pytest.mark.skipif(not os.path.exists("/proc/self/autogroup"),
+                    reason="the kernel has no autogroup scheduling")
+def test_under_a_niced_up_every_childs_session_follows_its_niceness() -> None:
+    """`nice -n 3 dual-aeb up`: the rule service and gateway sessions at 3, the MLLM's at 13,
+    so that the MLLM stays `--mllm-nice` steps below them (a new session starts at 0)."""
+    script = (
+        "import os, sys, time\n"
+        "from cli import up\n"
+        "kids = [up.spawn([sys.executable, '-c', 'import time; time.sleep(30)'], nice=n)\n"
+        "        for n in (0, 10)]\n"
+        "try:\n"
+        "    for _ in range(100):\n"
+        "        groups = [open(f'/proc/{k.pid}/autogroup').read().split()[-1] for k in kids]\n"
+        "        nices = [str(os.getpriority(os.PRIO_PROCESS, k.pid)) for k in kids]\n"
+        "        if groups == nices:\n"
+        "            break\n"
+        "        time.sleep(0.05)\n"
+        "    print(' '.join(nices), ' '.join(groups))\n"
+        "finally:\n"
+        "    for k in kids:\n"
+        "        k.kill()\n"
+        "        k.wait()\n")
+    own = os.getpriority(os.PRIO_PROCESS, 0)
+    done = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True,
+                          text=True, timeout=60, preexec_fn=lambda: os.nice(3),
+                          env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert done.returncode == 0, done.stderr
+    nices, groups = done.stdout.split()[:2], done.stdout.split()[2:]
+    assert nices == [str(min(19, own + 3)), str(min(19, own + 13))]
+    assert groups == nices, done.stderr
+
+
 def test_up_passes_the_rule_workers_through() -> None:
     import argparse
 
