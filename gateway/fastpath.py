@@ -15,8 +15,8 @@ from pydantic import ValidationError
 from starlette.types import Send
 
 from proto import DecideRequest, Limits
-from services.common.asgi import header
-from services.common.fastpath import JsonFastPath, Scope, send_json_body
+from services.common.asgi import Scope, header, send_body
+from services.common.fastpath import JsonFastPath
 from services.common.http import ServiceError, validate_body
 
 __all__ = ["DecideFastPath", "id_headers"]
@@ -48,7 +48,7 @@ class DecideFastPath(JsonFastPath):
         try:  # (logged already; the metrics can wait until the answer has left)
             answer = response.model_dump_json().encode()
             done_at = self._clock()
-            await send_json_body(send, answer, [
+            await send_body(send, 200, answer, [
                 (name.encode(), value.encode("latin-1", "replace")) for name, value
                 in id_headers(client_request_id, decision_id).items()])
         finally:

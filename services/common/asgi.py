@@ -1,5 +1,5 @@
-"""Two ASGI chores the hand-written layers share (the gateway's fast path, the request limit,
-the bearer and Host/Origin checks): reading a request header, answering a JSON error."""
+"""ASGI chores the hand-written layers share (the fast paths, the request limit, the bearer
+and Host/Origin checks): reading a request header, answering with a whole JSON body."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import json
 from collections.abc import Callable, Iterable, MutableMapping
 from typing import Any
 
-__all__ = ["Scope", "header", "send_json"]
+__all__ = ["Scope", "header", "send_body", "send_json"]
 
 Scope = MutableMapping[str, Any]
 
@@ -20,11 +20,17 @@ def header(scope: Scope, name: bytes) -> str | None:
     return None
 
 
-async def send_json(send: Callable, status: int, detail: str,
+async def send_body(send: Callable, status: int, body: bytes,
                     headers: Iterable[tuple[bytes, bytes]] = ()) -> None:
-    """A whole `{"detail": ...}` answer, as `services.common.http`'s handlers write them."""
-    body = json.dumps({"detail": detail}, separators=(",", ":")).encode()
+    """A whole answer whose body is the JSON `body`."""
     await send({"type": "http.response.start", "status": status, "headers": [
         (b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
         *headers]})
     await send({"type": "http.response.body", "body": body})
+
+
+async def send_json(send: Callable, status: int, detail: str,
+                    headers: Iterable[tuple[bytes, bytes]] = ()) -> None:
+    """A whole `{"detail": ...}` answer, as `services.common.http`'s handlers write them."""
+    await send_body(send, status, json.dumps({"detail": detail}, separators=(",", ":")).encode(),
+                    headers)

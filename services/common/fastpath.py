@@ -7,16 +7,19 @@ to the FastAPI app unchanged: other routes, and any request the fast path declin
 over the limit, one that does not validate, a service not ready); for those the body read so
 far is replayed, so the app's route and the shared handlers (`services.common.install_common`)
 give their usual 413 / 415 / 422 / 503 answers and the route stays what OpenAPI documents.
+A body declared longer than the limit goes to the app unread. An exception in `answer`
+(after the body validated: a bug) is a 500 from the server, not a 422.
 
     class Answer(JsonFastPath):
         async def answer(self, scope, body, received_at, send) -> bool:
             ...   # parse; return False to decline (before sending anything), else send
+                  # (services.common.asgi.send_body)
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterable, MutableMapping
+from collections.abc import Callable, MutableMapping
 from typing import Any
 
 from fastapi import FastAPI
@@ -25,7 +28,7 @@ from starlette.types import Receive, Send
 from .asgi import Scope, header
 from .http import is_json
 
-__all__ = ["FastPathApp", "JsonFastPath", "Scope", "send_json_body"]
+__all__ = ["FastPathApp", "JsonFastPath"]
 
 Message = MutableMapping[str, Any]
 
@@ -51,6 +54,10 @@ class JsonFastPath:
                 or scope["method"] != "POST" or not is_json(header(scope, b"content-type") or ""):
             await self.app(scope, receive, send)  # (the route answers 415 for a non-JSON body)
             return
+        declared = header(scope, b"content-length")
+        if declared is not None and declared.isdigit() and int(declared) > self._max:
+            await self.app(scope, receive, send)  # (413 before reading it)
+            return
         received_at = self._clock()
         chunks: list[bytes] = []
         size, more = 0, True
@@ -66,15 +73,6 @@ class JsonFastPath:
         if size <= self._max and await self.answer(scope, body, received_at, send):
             return
         await self.app(scope, _replay(body, more, receive), send)
-
-
-async def send_json_body(send: Send, body: bytes,
-                         headers: Iterable[tuple[bytes, bytes]] = ()) -> None:
-    """A whole 200 answer whose body is the JSON `body`."""
-    await send({"type": "http.response.start", "status": 200, "headers": [
-        (b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-        *headers]})
-    await send({"type": "http.response.body", "body": body})
 
 
 class FastPathApp(FastAPI):

@@ -29,8 +29,9 @@ from proto import (
     Scene,
 )
 from services.common import install_common, parse_body
+from services.common.asgi import Scope, send_body
 from services.common.docs import install_docs
-from services.common.fastpath import FastPathApp, JsonFastPath, Scope, send_json_body
+from services.common.fastpath import FastPathApp, JsonFastPath
 from services.common.http import validate_body
 from services.common.metrics import add_process_metrics
 from services.common.openapi import body_schema, error_responses
@@ -68,7 +69,7 @@ class _AssessFastPath(JsonFastPath):
             scene = validate_body(body, Scene, self._limits)
         except ValidationError:
             return False  # the route names the field
-        await send_json_body(send, self._answer(scene, received_at))
+        await send_body(send, 200, self._answer(scene, received_at))
         return True
 
 

@@ -7,7 +7,8 @@ from typing import Any
 
 import pytest
 
-from services.common.fastpath import JsonFastPath, send_json_body
+from services.common.asgi import send_body
+from services.common.fastpath import JsonFastPath
 
 MAX = 64
 OK = b'{"ok":true}'
@@ -26,7 +27,7 @@ class _Inner:
             body += message.get("body", b"")
             more = message.get("more_body", False)
         self.seen.append((scope["path"], body))
-        await send_json_body(send, b'{"from":"app"}')
+        await send_body(send, 200, b'{"from":"app"}')
 
 
 class _EchoOk(JsonFastPath):
@@ -35,17 +36,22 @@ class _EchoOk(JsonFastPath):
     async def answer(self, scope: Any, body: bytes, received_at: float, send: Any) -> bool:
         if body != OK:
             return False
-        await send_json_body(send, b'{"from":"fast"}')
+        await send_body(send, 200, b'{"from":"fast"}')
         return True
 
 
 def _call(app: Any, *, path: str = "/v1/x", method: str = "POST",
           content_type: bytes | None = b"application/json",
-          chunks: tuple[bytes, ...] = (OK,)) -> tuple[int, bytes]:
-    scope = {"type": "http", "path": path, "method": method,
-             "headers": [] if content_type is None else [(b"content-type", content_type)]}
+          chunks: tuple[bytes, ...] = (OK,), declared: int | None = None,
+          gone_after: int | None = None) -> tuple[int, bytes] | None:
+    """(status, body) of the answer; None when nothing was sent. `declared`: a
+    Content-Length header; `gone_after`: the client leaves after that many chunks."""
+    headers = [] if content_type is None else [(b"content-type", content_type)]
+    if declared is not None:
+        headers.append((b"content-length", str(declared).encode()))
+    scope = {"type": "http", "path": path, "method": method, "headers": headers}
     pending = [{"type": "http.request", "body": c, "more_body": i < len(chunks) - 1}
-               for i, c in enumerate(chunks)]
+               for i, c in enumerate(chunks)][:gone_after]
     sent: list[dict] = []
 
     async def receive() -> dict:
@@ -55,6 +61,8 @@ def _call(app: Any, *, path: str = "/v1/x", method: str = "POST",
         sent.append(message)
 
     asyncio.run(app(scope, receive, send))
+    if not sent:
+        return None
     return sent[0]["status"], b"".join(m.get("body", b"") for m in sent[1:])
 
 
@@ -81,3 +89,20 @@ def test_other_routes_methods_and_media_types_go_to_the_app(call: dict) -> None:
     fast = _EchoOk(inner, path="/v1/x", max_body_bytes=MAX)
     assert _call(fast, **call) == (200, b'{"from":"app"}')
     assert inner.seen == [(call.get("path", "/v1/x"), OK)]
+
+
+def test_a_body_declared_over_the_limit_goes_to_the_app_unread() -> None:
+    inner = _Inner()
+    fast = _EchoOk(inner, path="/v1/x", max_body_bytes=MAX)
+    assert _call(fast, declared=MAX + 1) == (200, b'{"from":"app"}')
+    assert inner.seen == [("/v1/x", OK)]  # all of it still there for the app to read
+    inner.seen.clear()
+    assert _call(fast, declared=len(OK)) == (200, b'{"from":"fast"}')
+    assert inner.seen == []
+
+
+def test_a_client_leaving_mid_body_gets_nothing_and_reaches_nothing() -> None:
+    inner = _Inner()
+    fast = _EchoOk(inner, path="/v1/x", max_body_bytes=MAX)
+    assert _call(fast, chunks=(OK[:4], OK[4:]), gone_after=1) is None
+    assert inner.seen == []
