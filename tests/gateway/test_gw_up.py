@@ -167,34 +167,25 @@ def test_up_lowers_the_mllm_services_cpu_priority_only() -> None:
         child = up.spawn([sys.executable, "-c", "import time; time.sleep(30)"], nice=nice)
         try:
             assert os.getpriority(os.PRIO_PROCESS, child.pid) == min(19, own + nice)
+            if os.path.exists("/proc/self/autogroup"):
+                assert_session_niceness(child.pid, min(19, own + nice))
         finally:
             child.kill()
             child.wait()
 
 
-@pytest.mark.skipif(not os.path.exists("/proc/self/autogroup"),
-                    reason="the kernel has no autogroup scheduling")
-def test_spawn_lowers_the_childs_session_where_the_kernel_schedules_by_session() -> None:
-    """With autogroup, a child in a session of its own is ranked by its session's niceness:
-    its own niceness alone would leave it an equal share beside the other services."""
-    from cli import up
-
-    for nice in (0, 7):
-        child = up.spawn([sys.executable, "-c", "import time; time.sleep(30)"], nice=nice)
-        try:
-            want = os.getpriority(os.PRIO_PROCESS, child.pid)  # own + nice, capped at 19
-            deadline = time.monotonic() + 5
-            while True:  # the child writes its session's niceness before it execs
-                group = Path(f"/proc/{child.pid}/autogroup").read_text().split()
-                if int(group[-1]) == want or time.monotonic() > deadline:
-                    break
-                time.sleep(0.02)
-            own_group = Path("/proc/self/autogroup").read_text().split()[0]
-            assert group[0] != own_group  # a session of its own
-            assert int(group[-1]) == want
-        finally:
-            child.kill()
-            child.wait()
+def assert_session_niceness(pid: int, want: int) -> None:
+    """With autogroup scheduling a child in a session of its own is ranked by its session's
+    niceness (its own alone would leave it an equal share beside the other services): the
+    child is in a session other than ours, at niceness `want`."""
+    deadline = time.monotonic() + 5
+    while True:  # the child writes its session's niceness before it execs
+        group = Path(f"/proc/{pid}/autogroup").read_text().split()
+        if int(group[-1]) == want or time.monotonic() > deadline:
+            break
+        time.sleep(0.02)
+    assert group[0] != Path("/proc/self/autogroup").read_text().split()[0]
+    assert int(group[-1]) == want
 
 
 @pytest.mark.skipif(not os.path.exists("/proc/self/autogroup"),
