@@ -22,6 +22,7 @@ QUEUE_GAUGE = "dual_aeb_mllm_queue_depth"
 INFLIGHT_GAUGE = "dual_aeb_gateway_mllm_inflight"
 OVER_BUDGET_COUNTER = "dual_aeb_gateway_over_budget_total"
 MLLM_CALLS_COUNTER = "dual_aeb_gateway_mllm_calls_total"
+RULE_CALLS_COUNTER = "dual_aeb_gateway_rule_calls_total"
 REPLICA_INFO_GAUGE = "dual_aeb_gateway_mllm_replica_info"
 REPLICA_CALLS_COUNTER = "dual_aeb_gateway_mllm_replica_calls_total"
 REPLICA_INFLIGHT_GAUGE = "dual_aeb_gateway_mllm_replica_inflight"
@@ -289,6 +290,14 @@ def render_markdown(report: dict) -> str:
                          f"{_gauge(svc, 'gateway', INFLIGHT_GAUGE)} | "
                          f"{_counter(svc, 'gateway', MLLM_CALLS_COUNTER)} | "
                          f"{_counter(svc, 'gateway', OVER_BUDGET_COUNTER)} |")
+    lines += ["", "## Gateway rule-service calls", "",
+              "Why answers carry `rule_service_unavailable`: calls that timed out or failed, "
+              "calls the open breaker held back, and calls the budget left no time for "
+              "(each of those answered by the in-process rule).", "",
+              "| streams | rule-service calls by outcome |", "|---|---|"]
+    for run in report["runs"]:
+        lines.append(f"| {run['streams']} | "
+                     f"{_counter(run['services'], 'gateway', RULE_CALLS_COUNTER)} |")
     lines += ["", "## Processes (over the run)", "",
               "| streams | process | CPU cores | CPU s | RSS max MB | read from |",
               "|---|---|---|---|---|---|"]

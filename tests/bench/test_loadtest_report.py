@@ -159,6 +159,18 @@ def test_the_report_names_a_profile_as_a_profile_and_shows_the_knee() -> None:
     assert "profile" not in plain.lower() and "Knee" not in plain
 
 
+def test_the_gateways_rule_calls_say_why_decisions_were_taken_in_process() -> None:
+    report = _report(None, [3, 6])
+    counters = report["runs"][1]["services"]["gateway"]["counters"]
+    counters["dual_aeb_gateway_rule_calls_total{outcome=ok}"] = 120.0
+    counters["dual_aeb_gateway_rule_calls_total{outcome=timeout}"] = 3.0
+    counters["dual_aeb_gateway_rule_calls_total{outcome=breaker_open}"] = 57.0
+    report["runs"][0]["services"]["gateway"]["scraped"] = False
+    md = render_markdown(report)
+    assert "| 6 | outcome=ok 120, outcome=timeout 3, outcome=breaker_open 57 |" in md
+    assert "| 3 | n/a |" in md
+
+
 def test_the_plot_is_written(tmp_path) -> None:
     from bench.loadtest.plot import plot_latency_vs_load
 
