@@ -55,7 +55,7 @@ x-mllm: &mllm
   healthcheck:
     <<: *healthcheck
     test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8102/readyz', timeout=2)"]
-    start_period: 300s  # the first start builds the embedded tiny model
+    start_period: 300s  # loading the model (where the package ships none, building one)
   restart: unless-stopped
   cpu_shares: 110
 
@@ -84,7 +84,8 @@ services:
       - "${DUAL_AEB_BIND:-127.0.0.1}:8102:8102"
 
   # more replicas: each its own container and host port; they start once `mllm` is healthy,
-  # so that the first start's tiny-model build in the shared cache is done once
+  # so that a first start that builds the untrained tiny model into the shared cache (an
+  # image without the shipped model) does it once
   mllm-2:
     <<: *mllm
     profiles: ["replicas"]

@@ -23,7 +23,8 @@ RUN pip install ".[mllm]" \
 USER 10001:10001
 
 # configuration by environment: every MLLMSettings field as DUAL_AEB_MLLM_<NAME>;
-# without DUAL_AEB_MLLM_MODEL the embedded tiny model is built into the cache on first start
+# without DUAL_AEB_MLLM_MODEL the package's shipped default model serves (an untrained tiny
+# model is built into the cache on first start only where the package ships none)
 ENV DUAL_AEB_MLLM_HOST=0.0.0.0 DUAL_AEB_MLLM_PORT=8102 \
     DUAL_AEB_MLLM_CACHE_DIR=/var/cache/dual-aeb
 VOLUME /var/cache/dual-aeb

@@ -2,7 +2,8 @@
 
 Routes: `POST /v1/infer`, and from `install_common`: `/healthz`, `/readyz` (503 until the model
 is loaded), `/metrics`. Without an injected runner the model loads in a worker thread at
-startup (the embedded tiny model is built into the cache on first use), so the process answers
+startup (the package's default model; where it ships none, the untrained tiny model is built
+into the cache on first use), so the process answers
 `/healthz` at once.
 """
 
