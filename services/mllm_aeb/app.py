@@ -3,8 +3,7 @@
 Routes: `POST /v1/infer`, and from `install_common`: `/healthz`, `/readyz` (503 until the model
 is loaded), `/metrics`. Without an injected runner the model loads in a worker thread at
 startup (the package's default model; where it ships none, the untrained tiny model is built
-into the cache on first use), so the process answers
-`/healthz` at once.
+into the cache on first use), so the process answers `/healthz` at once.
 """
 
 from __future__ import annotations
