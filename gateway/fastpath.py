@@ -17,7 +17,7 @@ from starlette.types import Send
 from proto import DecideRequest, Limits
 from services.common.asgi import Scope, header, send_body
 from services.common.fastpath import JsonFastPath
-from services.common.http import ServiceError, validate_body
+from services.common.http import ServiceError
 
 __all__ = ["DecideFastPath", "id_headers"]
 
@@ -25,17 +25,14 @@ __all__ = ["DecideFastPath", "id_headers"]
 class DecideFastPath(JsonFastPath):
     def __init__(self, app: Callable, *, holder: dict, limits: Limits, max_body_bytes: int,
                  clock: Callable[[], float] = time.perf_counter) -> None:
-        super().__init__(app, path="/v1/decide", max_body_bytes=max_body_bytes, clock=clock)
+        super().__init__(app, path="/v1/decide", model=DecideRequest, limits=limits,
+                         max_body_bytes=max_body_bytes, clock=clock)
         self._holder = holder  # {"service": DecideService} while the app is up
-        self._limits = limits
 
-    async def answer(self, scope: Scope, body: bytes, received_at: float, send: Send) -> bool:
+    async def answer(self, scope: Scope, request: DecideRequest, received_at: float,
+                     send: Send) -> bool:
         service = self._holder.get("service")
         if service is None:
-            return False
-        try:
-            request = validate_body(body, DecideRequest, self._limits)
-        except ValidationError:
             return False
         client_request_id = (header(scope, b"x-request-id") or "")[:128] or None
         try:

@@ -11,9 +11,14 @@ A body declared longer than the limit goes to the app unread. An exception in `a
 (after the body validated: a bug) is a 500 from the server, not a 422.
 
     class Answer(JsonFastPath):
-        async def answer(self, scope, body, received_at, send) -> bool:
-            ...   # parse; return False to decline (before sending anything), else send
+        async def answer(self, scope, parsed, received_at, send) -> bool:
+            ...   # return False to decline (before sending anything), else send
                   # (services.common.asgi.send_body)
+
+    Answer(app, path="/v1/x", model=Request, limits=limits, max_body_bytes=...)
+
+The body is validated here, as the route validates it (`services.common.http.validate_body`);
+one that does not validate goes to the route, which names the field.
 """
 
 from __future__ import annotations
@@ -23,10 +28,13 @@ from collections.abc import Callable, MutableMapping
 from typing import Any
 
 from fastapi import FastAPI
+from pydantic import BaseModel, ValidationError
 from starlette.types import Receive, Send
 
+from proto import Limits
+
 from .asgi import Scope, header
-from .http import is_json
+from .http import is_json, validate_body
 
 __all__ = ["FastPathApp", "JsonFastPath"]
 
@@ -34,20 +42,31 @@ Message = MutableMapping[str, Any]
 
 
 class JsonFastPath:
-    """Serves `POST path` with a JSON body of at most `max_body_bytes` through `answer`;
-    passes every other request, and each one `answer` declines, to `app`."""
+    """Serves `POST path` with a JSON body of at most `max_body_bytes` that validates as
+    `model` under `limits` through `answer`; passes every other request, and each one
+    `answer` declines, to `app`."""
 
-    def __init__(self, app: Callable, *, path: str, max_body_bytes: int,
-                 clock: Callable[[], float] = time.perf_counter) -> None:
+    def __init__(self, app: Callable, *, path: str, model: type[BaseModel], limits: Limits,
+                 max_body_bytes: int, clock: Callable[[], float] = time.perf_counter) -> None:
         self.app = app
         self.path = path
+        self._model = model
+        self._limits = limits
         self._max = max_body_bytes
         self._clock = clock
 
-    async def answer(self, scope: Scope, body: bytes, received_at: float, send: Send) -> bool:
-        """Answer the request and return True, or return False without sending anything:
-        the app then answers it."""
+    async def answer(self, scope: Scope, parsed: Any, received_at: float, send: Send) -> bool:
+        """Answer the request (its body `parsed`, an instance of `model`) and return True,
+        or return False without sending anything: the app then answers it."""
         raise NotImplementedError
+
+    async def _answered(self, scope: Scope, body: bytes, received_at: float,
+                        send: Send) -> bool:
+        try:
+            parsed = validate_body(body, self._model, self._limits)
+        except ValidationError:
+            return False  # the route names the field
+        return await self.answer(scope, parsed, received_at, send)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or scope["path"] != self.path \
@@ -70,7 +89,7 @@ class JsonFastPath:
             size += len(chunk)
             more = message.get("more_body", False)
         body = b"".join(chunks)
-        if size <= self._max and await self.answer(scope, body, received_at, send):
+        if size <= self._max and await self._answered(scope, body, received_at, send):
             return
         await self.app(scope, _replay(body, more, receive), send)
 

@@ -3,7 +3,7 @@
 The core runs on the event loop: one assessment is a fraction of a millisecond and bounded
 by the list caps, so a thread hop would cost more than it saves. A well-formed body is
 answered by a fast path in front of FastAPI (`services.common.fastpath`); the route answers
-the rest (413 / 415 / 422) and documents the endpoint. Both decide through `answer`.
+the rest (413 / 415 / 422) and documents the endpoint. Both go through `decide`.
 """
 
 from __future__ import annotations
@@ -14,7 +14,6 @@ from collections.abc import Callable
 from fastapi import Request
 from fastapi.responses import Response
 from prometheus_client import CollectorRegistry, Counter, Histogram
-from pydantic import ValidationError
 from starlette.types import Send
 
 from proto import (
@@ -32,7 +31,6 @@ from services.common import install_common, parse_body
 from services.common.asgi import Scope, send_body
 from services.common.docs import install_docs
 from services.common.fastpath import FastPathApp, JsonFastPath
-from services.common.http import validate_body
 from services.common.metrics import add_process_metrics
 from services.common.openapi import body_schema, error_responses
 
@@ -56,20 +54,16 @@ def _warm_up(settings: RuleServiceSettings) -> None:
 
 
 class _AssessFastPath(JsonFastPath):
-    """`POST /v1/assess` with a body that validates: `answer(scene, received_at)`."""
+    """`POST /v1/assess` with a body that validates: `decide(scene, received_at)`."""
 
-    def __init__(self, app: Callable, *, answer: Callable[[Scene, float], bytes],
+    def __init__(self, app: Callable, *, decide: Callable[[Scene, float], bytes],
                  limits: Limits, max_body_bytes: int) -> None:
-        super().__init__(app, path="/v1/assess", max_body_bytes=max_body_bytes)
-        self._answer = answer
-        self._limits = limits
+        super().__init__(app, path="/v1/assess", model=Scene, limits=limits,
+                         max_body_bytes=max_body_bytes)
+        self._decide = decide
 
-    async def answer(self, scope: Scope, body: bytes, received_at: float, send: Send) -> bool:
-        try:
-            scene = validate_body(body, Scene, self._limits)
-        except ValidationError:
-            return False  # the route names the field
-        await send_body(send, 200, self._answer(scene, received_at))
+    async def answer(self, scope: Scope, scene: Scene, received_at: float, send: Send) -> bool:
+        await send_body(send, 200, self._decide(scene, received_at))
         return True
 
 
@@ -95,7 +89,7 @@ def create_app(settings: RuleServiceSettings | None = None, *,
     for action in Action:
         decisions.labels(action.value)
 
-    def answer(scene: Scene, start: float) -> bytes:
+    def decide(scene: Scene, start: float) -> bytes:
         """The decision on `scene` as the answer's body, observed in the metrics (`start`:
         when the request's body began to be read)."""
         decision = assess(scene, settings.core)
@@ -111,7 +105,7 @@ def create_app(settings: RuleServiceSettings | None = None, *,
                       docs_url=None, redoc_url=None)
     install_common(app, registry=registry, ready=lambda: True)
     install_docs(app)
-    app.fast_path = _AssessFastPath(app.call_fastapi, answer=answer, limits=settings.limits,
+    app.fast_path = _AssessFastPath(app.call_fastapi, decide=decide, limits=settings.limits,
                                     max_body_bytes=settings.max_body_bytes)
 
     @app.post("/v1/assess", response_model=RuleDecision,
@@ -120,6 +114,6 @@ def create_app(settings: RuleServiceSettings | None = None, *,
     async def assess_route(request: Request) -> Response:
         start = time.perf_counter()
         scene = await parse_body(request, Scene, settings.limits, settings.max_body_bytes)
-        return Response(content=answer(scene, start), media_type="application/json")
+        return Response(content=decide(scene, start), media_type="application/json")
 
     return app

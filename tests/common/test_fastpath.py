@@ -6,7 +6,9 @@ import asyncio
 from typing import Any
 
 import pytest
+from pydantic import BaseModel
 
+from proto import DEFAULT_LIMITS
 from services.common.asgi import send_body
 from services.common.fastpath import JsonFastPath
 
@@ -30,11 +32,18 @@ class _Inner:
         await send_body(send, 200, b'{"from":"app"}')
 
 
-class _EchoOk(JsonFastPath):
-    """Answers `{"ok":true}` bodies, declines every other."""
+class _Ok(BaseModel):
+    ok: bool
 
-    async def answer(self, scope: Any, body: bytes, received_at: float, send: Any) -> bool:
-        if body != OK:
+
+class _EchoOk(JsonFastPath):
+    """Answers bodies that say `{"ok": true}`, declines every other."""
+
+    def __init__(self, app: Any) -> None:
+        super().__init__(app, path="/v1/x", model=_Ok, limits=DEFAULT_LIMITS, max_body_bytes=MAX)
+
+    async def answer(self, scope: Any, parsed: _Ok, received_at: float, send: Any) -> bool:
+        if not parsed.ok:
             return False
         await send_body(send, 200, b'{"from":"fast"}')
         return True
@@ -68,16 +77,18 @@ def _call(app: Any, *, path: str = "/v1/x", method: str = "POST",
 
 def test_a_body_it_answers_never_reaches_the_app() -> None:
     inner = _Inner()
-    fast = _EchoOk(inner, path="/v1/x", max_body_bytes=MAX)
+    fast = _EchoOk(inner)
     assert _call(fast, chunks=(OK[:4], OK[4:])) == (200, b'{"from":"fast"}')
     assert inner.seen == []
 
 
 @pytest.mark.parametrize("chunks", [(b'{"ok":false}',), (b'{"ok":', b"false}"),
+                                    (b'{"ok":"maybe"}',), (b'{"ok":true,"ok":true}',),
                                     (b"x" * 40, b"y" * 40, b"z" * 40)])  # the last: over MAX
-def test_a_declined_or_oversized_body_reaches_the_app_whole(chunks: tuple[bytes, ...]) -> None:
+def test_a_declined_invalid_or_oversized_body_reaches_the_app_whole(
+        chunks: tuple[bytes, ...]) -> None:
     inner = _Inner()
-    fast = _EchoOk(inner, path="/v1/x", max_body_bytes=MAX)
+    fast = _EchoOk(inner)
     assert _call(fast, chunks=chunks) == (200, b'{"from":"app"}')
     assert inner.seen == [("/v1/x", b"".join(chunks))]
 
@@ -86,14 +97,14 @@ def test_a_declined_or_oversized_body_reaches_the_app_whole(chunks: tuple[bytes,
                                   {"content_type": b"text/plain"}, {"content_type": None}])
 def test_other_routes_methods_and_media_types_go_to_the_app(call: dict) -> None:
     inner = _Inner()
-    fast = _EchoOk(inner, path="/v1/x", max_body_bytes=MAX)
+    fast = _EchoOk(inner)
     assert _call(fast, **call) == (200, b'{"from":"app"}')
     assert inner.seen == [(call.get("path", "/v1/x"), OK)]
 
 
 def test_a_body_declared_over_the_limit_goes_to_the_app_unread() -> None:
     inner = _Inner()
-    fast = _EchoOk(inner, path="/v1/x", max_body_bytes=MAX)
+    fast = _EchoOk(inner)
     assert _call(fast, declared=MAX + 1) == (200, b'{"from":"app"}')
     assert inner.seen == [("/v1/x", OK)]  # all of it still there for the app to read
     inner.seen.clear()
@@ -103,6 +114,6 @@ def test_a_body_declared_over_the_limit_goes_to_the_app_unread() -> None:
 
 def test_a_client_leaving_mid_body_gets_nothing_and_reaches_nothing() -> None:
     inner = _Inner()
-    fast = _EchoOk(inner, path="/v1/x", max_body_bytes=MAX)
+    fast = _EchoOk(inner)
     assert _call(fast, chunks=(OK[:4], OK[4:]), gone_after=1) is None
     assert inner.seen == []
