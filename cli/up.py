@@ -377,6 +377,7 @@ def set_autogroup(nice: int) -> None:  # pragma: no cover - in the child, fork t
     niceness per 100 ms, system-wide (EAGAIN otherwise): tried again a few times, then a
     warning on stderr, and the child runs without it.
     """
+    error: OSError | None = None
     for _ in range(AUTOGROUP_TRIES):
         try:
             with open(AUTOGROUP_PATH, "w") as group:
@@ -384,13 +385,12 @@ def set_autogroup(nice: int) -> None:  # pragma: no cover - in the child, fork t
             return
         except FileNotFoundError:
             return
-        except BlockingIOError:
+        except BlockingIOError as exc:  # refused for now: again after the kernel's 100 ms
+            error = exc
             time.sleep(AUTOGROUP_RETRY_S)
         except OSError as exc:
             error = exc
             break
-    else:
-        error = BlockingIOError("the kernel refused it again and again")
     os.write(2, f"dual-aeb up: could not lower the session's CPU priority to niceness "
                 f"{nice} ({error}); it shares the CPU equally with the others\n".encode())
 
