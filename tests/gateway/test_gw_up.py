@@ -181,12 +181,19 @@ def assert_session_niceness(pid: int, want: int) -> None:
     child is in a session other than ours, at niceness `want`."""
     deadline = time.monotonic() + 5
     while True:  # the child writes its session's niceness before it execs
-        group = Path(f"/proc/{pid}/autogroup").read_text().split()
-        if int(group[-1]) == want or time.monotonic() > deadline:
+        group = autogroup(pid)
+        if group[1] == want or time.monotonic() > deadline:
             break
         time.sleep(0.02)
-    assert group[0] != Path("/proc/self/autogroup").read_text().split()[0]
-    assert int(group[-1]) == want
+    assert group[0] != autogroup("self")[0]
+    assert group[1] == want
+
+
+def autogroup(pid: int | str) -> tuple[str, int]:
+    """A process's autogroup as (name, niceness). The kernel prints nothing for a process in
+    the root group (one whose session predates autogroup, as in some containers): ("", 0)."""
+    fields = Path(f"/proc/{pid}/autogroup").read_text().split()
+    return (fields[0], int(fields[-1])) if fields else ("", 0)
 
 
 @pytest.mark.skipif(not os.path.exists("/proc/self/autogroup"),
