@@ -110,11 +110,19 @@ def _off_area(ego: EgoRollout, area: shapely.Geometry | None) -> np.ndarray:
 
 def _offroad(agents: AgentRollout, idcs: np.ndarray, area: shapely.Geometry) -> np.ndarray:
     """True for agents (of `idcs`) whose boxes stay wholly outside `area` the whole time:
-    the convex hull of all their boxes misses it. Only run for agents with a TTC hit."""
-    corners = box_corners(agents.poses[idcs], agents.length[idcs, None],
-                          agents.width[idcs, None])  # (k, n_times, 4, 2)
-    hulls = shapely.convex_hull(shapely.multipoints(corners.reshape(len(idcs), -1, 2)))
-    return ~shapely.intersects(hulls, area)
+    the convex hull of all their boxes misses it. An agent whose centre lies inside the area
+    now is not (its box meets the area), and needs no hull. Only run for agents with a TTC
+    hit."""
+    offroad_mask = np.zeros(len(idcs), dtype=bool)
+    centre = agents.where[0, idcs]  # (k,) complex, at time 0
+    outside_mask = ~shapely.contains_xy(area, centre.real, centre.imag)
+    if outside_mask.any():
+        rest = idcs[outside_mask]
+        corners = box_corners(agents.poses[rest], agents.length[rest, None],
+                              agents.width[rest, None])  # (k', n_times, 4, 2)
+        hulls = shapely.convex_hull(shapely.multipoints(corners.reshape(len(rest), -1, 2)))
+        offroad_mask[outside_mask] = ~shapely.intersects(hulls, area)
+    return offroad_mask
 
 
 class EgoSweep(NamedTuple):
