@@ -13,7 +13,7 @@ shared VM varies two- to threefold from hour to hour.
 - `gateway parse`: `DecideRequest` from the body (`validate_body`: pydantic's validation
   and the duplicate-key check), as the gateway's fast path reads it;
 - `duplicate-key check`: that check alone (a second parse, by the standard library);
-- `rule parse`: the `Scene` alone, as the rule service reads it from the gateway;
+- `rule parse`: the `Scene` alone, as the gateway serialises it for the rule service;
 - `rule core`: `assess` of the validated scene;
 - `gateway app`: the gateway's ASGI app in process, body in, answer out (parse, streams,
   arbitration, the decision log, metrics), the rule service answering at once with a fixed
@@ -92,8 +92,8 @@ def _stage(stage: str, bodies: list[bytes], tmp: str) -> Callable[[bytes], objec
 
     limits = Limits()
 
-    def scene_json(body: bytes) -> bytes:
-        return json.dumps(json.loads(body)["scene"]).encode()
+    def scene_json(body: bytes) -> bytes:  # as the gateway sends it to the rule service
+        return DecideRequest.model_validate_json(body).scene.model_dump_json().encode()
 
     if stage == "gateway parse":
         return lambda body: validate_body(body, DecideRequest, limits)
