@@ -148,6 +148,9 @@ services:
       DUAL_AEB_GATEWAY_MLLM_URLS: "${DUAL_AEB_GATEWAY_MLLM_URLS:-http://mllm:8102}"
       DUAL_AEB_GATEWAY_LOG_PATH: /var/lib/dual-aeb/decisions.jsonl
       DUAL_AEB_GATEWAY_BUDGET_MS: "${DUAL_AEB_GATEWAY_BUDGET_MS:-50}"
+      # processes beside the gateway's loop that parse each request and make its rule
+      # decision (as `dual-aeb up`); 0: the gateway calls the rule service for it
+      DUAL_AEB_GATEWAY_PREPARE_WORKERS: "${DUAL_AEB_GATEWAY_PREPARE_WORKERS:-2}"
       # the safety floor is the gateway's own default (hard_brake_floor_s, docs/gateway.md)
       # unless set here: the image serves the trained default model
     volumes:

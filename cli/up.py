@@ -73,6 +73,10 @@ UNTRAINED_MLLM_FLOOR_S: float = RuleConfig.model_fields["emergency_time"].defaul
 FLOOR_ENV = "DUAL_AEB_GATEWAY_HARD_BRAKE_FLOOR_S"
 # niceness added to the MLLM child: its seconds of compute yield to the millisecond path
 MLLM_NICE = 10
+# the gateway's prepare workers (gateway.prepare_workers): one per vCPU of a small edge box,
+# so that parsing and the rule decision run beside the gateway's loop, not through the rule
+# service (docs/loadtest.md: 20 streams x 20 Hz held on 2 vCPUs, against 10-15 without)
+PREPARE_WORKERS = 2
 # a session's scheduling group and its niceness (Linux with CONFIG_SCHED_AUTOGROUP); an
 # unprivileged write may be refused for 100 ms after anyone's last one
 AUTOGROUP_PATH = "/proc/self/autogroup"
@@ -103,6 +107,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rule-workers", type=_positive, default=1,
                         help="worker processes of the rule service on its one port "
                         "(`dual-aeb serve rule --workers`)")
+    parser.add_argument("--prepare-workers", type=_count, default=PREPARE_WORKERS,
+                        help="the gateway's processes that parse each request and make its "
+                        "rule decision (`dual-aeb serve gateway --prepare-workers`); 0: the "
+                        "gateway calls the rule service for it")
     parser.add_argument("--mllm-port", type=int, default=8102)
     parser.add_argument("--model", type=Path, default=None,
                         help="MLLM model directory (default: the trained model shipped in the "
@@ -134,6 +142,13 @@ def _positive(text: str) -> int:
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected 1 or more, got {value}")
+    return value
+
+
+def _count(text: str) -> int:
+    value = int(text)
+    if not 0 <= value <= 64:
+        raise argparse.ArgumentTypeError(f"expected 0 to 64, got {value}")
     return value
 
 
@@ -171,6 +186,7 @@ def _children(args: argparse.Namespace) -> list[tuple[str, str, list[str]]]:
     out.append(("gateway", url % args.gateway_port,
                 [*serve, "gateway", "--host", args.host, "--port", str(args.gateway_port),
                  "--rule-url", url % args.rule_port, "--mllm-url", mllm_url,
+                 "--prepare-workers", str(args.prepare_workers),
                  "--log-path", str(args.log_path), *_untrained_floor(args)]))
     return out
 

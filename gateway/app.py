@@ -39,6 +39,7 @@ from .config import GatewaySettings
 from .decision_log import open_log
 from .fastpath import DecideFastPath, id_headers
 from .metrics import GatewayMetrics
+from .prepare_workers import PrepareWorkers
 from .service import DecideService
 
 __all__ = ["build_service", "create_app"]
@@ -72,7 +73,7 @@ def build_service(settings: GatewaySettings, *, rule: RuleClient | None = None,
                   clock: Callable[[], float] = time.perf_counter) -> DecideService:
     """A `DecideService` with HTTP clients for whatever is not given (call in a loop): one
     MLLM client per replica of `settings.mllm_urls`, each with up to `mllm_max_inflight`
-    connections."""
+    connections; `settings.prepare_workers` prepare workers (started by its `warm_up`)."""
     token = settings.upstream_token
     if rule is None:
         rule = HttpRuleClient(settings.rule_url, transport=settings.rule_client,
@@ -82,8 +83,10 @@ def build_service(settings: GatewaySettings, *, rule: RuleClient | None = None,
                 for url in settings.mllm_urls]
     log = open_log(settings)
     local_rule = local_rule or LocalRuleClient.from_environment()
+    workers = PrepareWorkers(settings.prepare_workers, limits=settings.limits,
+                          digest=log is not None) if settings.prepare_workers else None
     return DecideService(settings, rule=rule, local_rule=local_rule, mllm=mllm, log=log,
-                         metrics=metrics, clock=clock)
+                         metrics=metrics, prepare_workers=workers, clock=clock)
 
 
 def create_app(settings: GatewaySettings | None = None, *, rule: RuleClient | None = None,

@@ -1,9 +1,10 @@
 """The gateway's fast path: the happy path of `POST /v1/decide` without FastAPI's layers.
 
 A well-formed body is parsed here and given to the same `DecideService.decide_deferred` the
-route calls; a body that does not validate, a request the stream's state refuses, or a
-service not ready goes on to the FastAPI route (`services.common.fastpath`), which answers
-413 / 415 / 422 / 403 / 429 / 503 as documented.
+route calls (with prepare workers, the body goes unparsed to `DecideService.decide_body`); a
+body that does not validate, a request the stream's state refuses, or a service not ready
+goes on to the FastAPI route (`services.common.fastpath`), which answers 413 / 415 / 422 /
+403 / 429 / 503 as documented.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from collections.abc import Callable
 from pydantic import ValidationError
 from starlette.types import Send
 
-from proto import DecideRequest, Limits
+from proto import DecideRequest, DecideResponse, Limits
 from services.common.asgi import Scope, header, send_body
 from services.common.fastpath import JsonFastPath
 from services.common.http import ServiceError
@@ -29,6 +30,23 @@ class DecideFastPath(JsonFastPath):
                          max_body_bytes=max_body_bytes, clock=clock)
         self._holder = holder  # {"service": DecideService} while the app is up
 
+    async def _answered(self, scope: Scope, body: bytes, received_at: float,
+                        send: Send) -> bool:
+        service = self._holder.get("service")
+        if service is None or not service.has_prepare_workers:
+            return await super()._answered(scope, body, received_at, send)
+        client_request_id = (header(scope, b"x-request-id") or "")[:128] or None
+        try:  # the body goes to a prepare worker unparsed
+            decided = await service.decide_body(
+                body, client_request_id=client_request_id, received_at=received_at,
+                client=scope.get("state", {}).get("client"))
+        except (ValidationError, ServiceError):  # refused by the stream's state: the route
+            return False  # answers it (422, 403, 429)
+        if decided is None:  # it does not validate: the route names the field
+            return False
+        await self._send(send, client_request_id, *decided)
+        return True
+
     async def answer(self, scope: Scope, request: DecideRequest, received_at: float,
                      send: Send) -> bool:
         service = self._holder.get("service")
@@ -36,11 +54,17 @@ class DecideFastPath(JsonFastPath):
             return False
         client_request_id = (header(scope, b"x-request-id") or "")[:128] or None
         try:
-            response, count, decision_id = await service.decide_deferred(
+            decided = await service.decide_deferred(
                 request, client_request_id=client_request_id, received_at=received_at,
                 client=scope.get("state", {}).get("client"))
         except (ValidationError, ServiceError):  # refused by the stream's state: the route
             return False  # answers it (422, 403, 429)
+        await self._send(send, client_request_id, *decided)
+        return True
+
+    async def _send(self, send: Send, client_request_id: str | None,
+                    response: DecideResponse, count: Callable[[float | None], None],
+                    decision_id: str) -> None:
         done_at = None
         try:  # (logged already; the metrics can wait until the answer has left)
             answer = response.model_dump_json().encode()
@@ -50,7 +74,6 @@ class DecideFastPath(JsonFastPath):
                 in id_headers(client_request_id, decision_id).items()])
         finally:
             count(done_at)
-        return True
 
 
 def id_headers(client_request_id: str | None, decision_id: str) -> dict[str, str]:

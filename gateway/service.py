@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import asyncio
 import functools
-import hashlib
 import logging
 import time
 import uuid
@@ -63,7 +62,7 @@ from proto import (
     Scene,
     Source,
 )
-from services.common.http import ServiceError
+from services.common.http import ServiceError, validate_body
 
 from .arbitration import SEVERITY, Final, Verdict, arbitrate_with, is_fresh, mllm_due
 from .breaker import CircuitBreaker
@@ -72,6 +71,8 @@ from .config import GatewaySettings
 from .decision_log import DecisionLog
 from .latency import LatencyEstimate, expected_in
 from .metrics import GatewayMetrics
+from .prepare import RequestHead, budget_hint, input_digest
+from .prepare_workers import PrepareWorkers, WorkerGone, WorkersBusy
 from .replicas import Replica, ReplicaSet, replica_name
 from .streams import CachedVerdict, StreamState, StreamTable
 
@@ -88,15 +89,6 @@ MLLM_CLIENT_SLACK_S = 0.25  # [s] past the MLLM's own deadline (it answers 504) 
 INLINE_DIGEST_BYTES = 64 * 1024  # smaller inputs are hashed inline; larger ones on a thread
 LATE_WAKE = 1.5  # a rule timeout read this many times its length late: this process was
 # starved of CPU (its timer fired late), which says nothing of the rule service
-
-
-def input_digest(scene_json: bytes, frame: str | None) -> str:
-    """SHA-256 of the scene as parsed (its JSON) and the frame, as in the decision log."""
-    digest = hashlib.sha256(scene_json)
-    if frame is not None:
-        digest.update(b"\0")
-        digest.update(frame.encode("ascii", "replace"))
-    return digest.hexdigest()
 
 
 class Decided(NamedTuple):
@@ -140,6 +132,9 @@ def _cached(verdict: CachedVerdict, timestamp: float) -> Verdict:
 class DecideService:
     """The gateway's core; owns the streams, breakers, MLLM replicas and background calls.
 
+    `prepare_workers`: with them, bodies go to `decide_body` and the rule service is not called
+    (`decide_deferred`'s rule decision is then this loop's rule library's).
+
     `mllm`: one MLLM client, a sequence of them (one per replica, named `mllm-0`, `mllm-1`,
     ... in that order), or None (or empty) for the rule path only."""
 
@@ -147,11 +142,13 @@ class DecideService:
                  local_rule: LocalRuleClient,
                  mllm: MllmClient | Sequence[MllmClient] | None,
                  log: DecisionLog | None = None, metrics: GatewayMetrics | None = None,
+                 prepare_workers: PrepareWorkers | None = None,
                  clock: Callable[[], float] = time.perf_counter) -> None:
         self.settings = settings
         self.metrics = metrics or GatewayMetrics()
         self._rule = rule
         self._local = local_rule
+        self._workers = prepare_workers
         self._log = log
         self._clock = clock
         self._arbitration = settings.arbitration
@@ -185,6 +182,11 @@ class DecideService:
 
     # -- the request path ------------------------------------------------------------------
 
+    @property
+    def has_prepare_workers(self) -> bool:
+        """Whether bodies should go to `decide_body` (see the constructor)."""
+        return self._workers is not None
+
     async def decide(self, request: DecideRequest, *, client_request_id: str | None = None,
                      received_at: float | None = None,
                      client: str | None = None) -> DecideResponse:
@@ -196,7 +198,7 @@ class DecideService:
         decided.count_answer(None)
         return decided.response
 
-    def check_request(self, request: DecideRequest, client: str | None) -> None:
+    def check_request(self, request: RequestHead, client: str | None) -> None:
         """Refuse what would change a stream that is not the client's own, before any work.
 
         - 403 when the stream belongs to another client (`client`: the authenticated token's
@@ -241,10 +243,7 @@ class DecideService:
         `decision_id` of the gateway's own (uuid4 hex: unique whatever clients send)."""
         t0 = self._clock() if received_at is None else received_at
         self.check_request(request, client)
-        decision_id = uuid.uuid4().hex
-        s = self.settings
-        budget_ms = request.budget_ms if request.budget_ms is not None else s.budget_ms
-        deadline = t0 + (budget_ms - s.margin_ms) / 1e3
+        deadline = self._deadline(request, t0)
         scene_json = request.scene.model_dump_json().encode()
         digest: Future[str] | str | None = None
         if self._log is not None and request.frame is not None \
@@ -259,6 +258,70 @@ class DecideService:
         rule, rule_ms, rule_fallback = await self._rule_decision(request.scene, scene_json,
                                                                  deadline, hash_input)
         hash_input()  # (if the rule call did not)
+        return await self._decide(request, rule, rule_ms, rule_fallback,
+                                  digest if digest is None or isinstance(digest, str)
+                                  else digest.result(), t0, client_request_id, client)
+
+    async def decide_body(self, body: bytes, *, client_request_id: str | None = None,
+                          received_at: float | None = None,
+                          client: str | None = None) -> Decided | None:
+        """`decide_deferred` for a body not yet parsed, prepared by a prepare worker
+        (`gateway.prepare_workers`; this service must have them): None when the body does not
+        validate (the caller answers it, naming the field), ValidationError / ServiceError
+        as `check_request` raises. The wait for a worker lasts at most until the deadline
+        less `local_rule_reserve_ms` (the budget the body names, read before it is parsed:
+        `gateway.prepare.budget_hint`); if no worker would answer or does answer in time,
+        or one fails, this loop parses the body and the rule library decides here
+        (`rule_service_unavailable`)."""
+        assert self._workers is not None, "decide_body needs prepare workers"
+        t0 = self._clock() if received_at is None else received_at
+        s = self.settings
+        t = self._clock()
+        timeout = ((t0 - t) * 1e3 + budget_hint(body, s.budget_ms) - s.margin_ms
+                   - s.local_rule_reserve_ms) / 1e3
+        outcome = "no_time"
+        if timeout > 0:
+            try:
+                prepared = await self._workers.prepare(body, timeout_s=timeout)
+            except WorkerGone:
+                outcome = "error"
+            except WorkersBusy:
+                outcome = "busy"
+            except TimeoutError:
+                outcome = "timeout"
+            else:
+                if prepared is None:
+                    return None
+                self.metrics.rule_call("ok").inc()
+                self.check_request(prepared, client)
+                return await self._decide(prepared, prepared.rule, (self._clock() - t) * 1e3,
+                                          None, prepared.digest, t0, client_request_id, client)
+        self.metrics.rule_call(outcome).inc()
+        try:
+            request = validate_body(body, DecideRequest, s.limits)
+        except ValidationError:
+            return None
+        self.check_request(request, client)
+        rule = self._local.assess_now(request.scene)
+        digest = None if self._log is None \
+            else input_digest(request.scene.model_dump_json().encode(), request.frame)
+        return await self._decide(request, rule, (self._clock() - t) * 1e3,
+                                  FallbackReason.RULE_SERVICE_UNAVAILABLE, digest, t0,
+                                  client_request_id, client)
+
+    def _deadline(self, request: RequestHead, t0: float) -> float:
+        return t0 + (self._budget_ms(request) - self.settings.margin_ms) / 1e3
+
+    def _budget_ms(self, request: RequestHead) -> float:
+        return request.budget_ms if request.budget_ms is not None else self.settings.budget_ms
+
+    async def _decide(self, request: RequestHead, rule: RuleDecision, rule_ms: float,
+                      rule_fallback: FallbackReason | None, digest: str | None, t0: float,
+                      client_request_id: str | None, client: str | None) -> Decided:
+        """Everything after the rule decision: stream state, MLLM path, arbitration, log."""
+        decision_id = uuid.uuid4().hex
+        budget_ms = self._budget_ms(request)
+        deadline = self._deadline(request, t0)
         state = self.streams.get(request.stream_id, owner=client)
         state.observe(request.timestamp, request.frame)
         state.note_rule(request.timestamp, rule)
@@ -285,8 +348,7 @@ class DecideService:
         if self._log is not None:
             assert digest is not None
             record = self._record(request, response, decision_id, client_request_id,
-                                  digest if isinstance(digest, str) else digest.result(),
-                                  budget_ms, rule_fallback is not None, path, final)
+                                  digest, budget_ms, rule_fallback is not None, path, final)
             try:
                 self._log.append(record)
             except OSError as exc:  # a full disk must not withhold a braking decision
@@ -301,7 +363,9 @@ class DecideService:
         s = self.settings
         t = self._clock()
         timeout = min(s.rule_timeout_ms, (deadline - t) * 1e3 - s.local_rule_reserve_ms) / 1e3
-        if timeout <= 0:
+        if self._workers is not None:
+            outcome = "in_loop"  # (a body the workers did not take: see decide_body)
+        elif timeout <= 0:
             outcome = "no_time"
         elif not self.rule_breaker.allow():
             outcome = "breaker_open"
@@ -352,7 +416,7 @@ class DecideService:
         return verdict is not None and is_fresh(timestamp - verdict.window_end,
                                                 self._arbitration)
 
-    async def _mllm_path(self, state: StreamState, request: DecideRequest, rule: RuleDecision,
+    async def _mllm_path(self, state: StreamState, request: RequestHead, rule: RuleDecision,
                          deadline: float) -> _MllmPath:
         path = _MllmPath()
         task: asyncio.Task[MllmOutcome] | None = None
@@ -450,7 +514,7 @@ class DecideService:
 
     # -- the background MLLM call ----------------------------------------------------------
 
-    def _launch(self, replica: Replica, state: StreamState, request: DecideRequest,
+    def _launch(self, replica: Replica, state: StreamState, request: RequestHead,
                 rule: RuleDecision, frames: list[str], window_end: float
                 ) -> asyncio.Task[MllmOutcome]:
         state.last_call = request.timestamp
@@ -515,7 +579,7 @@ class DecideService:
 
     # -- bookkeeping -----------------------------------------------------------------------
 
-    def _record(self, request: DecideRequest, response: DecideResponse, decision_id: str,
+    def _record(self, request: RequestHead, response: DecideResponse, decision_id: str,
                 client_request_id: str | None, digest: str, budget_ms: float,
                 rule_local: bool, path: _MllmPath, final: Final) -> dict[str, Any]:
         rule = response.rule
@@ -579,20 +643,33 @@ class DecideService:
         """What the gateway's /readyz body says beyond "ready": each upstream's breaker
         state (closed: calls go; open: failing, not called; half_open: one trial allowed),
         and `degraded` when the rule service or any MLLM replica is not closed (decisions
-        still come, from the in-process rule or without the slow path)."""
-        upstreams = {"rule": self.rule_breaker.state.name.lower()}
+        still come, from the in-process rule or without the slow path). With prepare workers,
+        `prepare_workers` (running of configured) stands for the rule service, degraded when
+        one is down."""
+        upstreams = {} if self._workers is not None \
+            else {"rule": self.rule_breaker.state.name.lower()}
         upstreams.update({r.name: r.breaker.state.name.lower() for r in self.replicas})
         degraded = any(state != "closed" for state in upstreams.values())
-        return {"status": "degraded" if degraded else "ready", "upstreams": upstreams}
+        health: dict[str, Any] = {"upstreams": upstreams}
+        if self._workers is not None:
+            running = self._workers.running
+            health["prepare_workers"] = {"running": running, "configured": len(self._workers)}
+            degraded = degraded or running < len(self._workers)
+        return {"status": "degraded" if degraded else "ready", **health}
 
     # -- lifecycle ---------------------------------------------------------------------------
 
     async def warm_up(self, scene: Scene, *, rule_calls: int = 3) -> None:
         """Run the in-process rule once and open pooled connections to the rule service (and
         the MLLM's, if its client can), so that the first requests and the first measured
-        MLLM call do not pay for cold paths (failures here count for nothing)."""
+        MLLM call do not pay for cold paths (failures here count for nothing). With rule
+        workers, start them instead of calling the rule service."""
         self._local.assess_now(scene)
         await asyncio.gather(*(replica.client.warm_up() for replica in self.replicas))
+        if self._workers is not None:
+            await self._workers.start(DecideRequest(stream_id="warm-up", timestamp=0.0,
+                                                    scene=scene).model_dump_json().encode())
+            return
         scene_json = scene.model_dump_json().encode()
         for _ in range(rule_calls):
             try:
@@ -607,6 +684,8 @@ class DecideService:
         if tasks:
             await asyncio.gather(*tasks, return_exceptions=True)
         await self._rule.aclose()
+        if self._workers is not None:
+            await self._workers.aclose()
         for replica in self.replicas:
             await replica.client.aclose()
         self._hasher.shutdown(wait=True)

@@ -15,6 +15,8 @@ import sys
 from pathlib import Path
 from urllib.parse import urlsplit, urlunsplit
 
+from cli.up import PREPARE_WORKERS
+
 from .profile import PROFILES
 from .schedule import ARRIVALS, KINDS
 from .stack import MAX_REPLICAS, MLLM_KINDS, profile_service_names
@@ -46,6 +48,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --start-stack: the MLLM service (embedded: `dual-aeb serve "
                         "mllm`, its default model on this machine; fake: gateway.fakes "
                         "answering after --fake-mllm-delay-s; none: the rule path only)")
+    target.add_argument("--prepare-workers", type=int, default=PREPARE_WORKERS,
+                        help="with --start-stack: the gateway's prepare workers, as `dual-aeb "
+                        "up --prepare-workers` (0: the gateway calls the rule service)")
     target.add_argument("--mllm-replicas", type=int, default=1,
                         help="with --start-stack: MLLM replicas (each with its own profile "
                         "proxy under --mllm-profile), the gateway calling each")
@@ -136,12 +141,17 @@ def _check(args: argparse.Namespace) -> list[int]:
             raise UsageError("--mllm-profile: needs an MLLM (--stack-mllm embedded or fake)")
         if not 1 <= args.mllm_replicas <= MAX_REPLICAS:
             raise UsageError(f"--mllm-replicas: must be in [1, {MAX_REPLICAS}]")
+        if not 0 <= args.prepare_workers <= 64:
+            raise UsageError("--prepare-workers: must be in [0, 64]")
         if args.mllm_replicas > 1 and args.stack_mllm == "none":
             raise UsageError("--mllm-replicas: needs an MLLM (--stack-mllm embedded or fake)")
     elif args.mllm_profile:
         raise UsageError("--mllm-profile: needs --start-stack; for services you started, run "
                          "`python -m bench.loadtest.profile` in front of each MLLM replica "
                          "yourself (docs/loadtest.md)")
+    elif args.prepare_workers != PREPARE_WORKERS:
+        raise UsageError("--prepare-workers: needs --start-stack; for a gateway you started, "
+                         "give it `--prepare-workers` yourself")
     elif args.mllm_replicas != 1:
         raise UsageError("--mllm-replicas: needs --start-stack; for replicas you started, "
                          "give --mllm-url once per replica")
@@ -272,7 +282,7 @@ def _run_count(n: int, args: argparse.Namespace, urls: dict, pids: dict, scenery
                for name in ("gateway", "rule", *(r["service"] for r in replicas))]
     targets += [Target(name, None, pids[name])  # the profile proxies' own share of CPU
                 for name in profile_service_names(len(replicas)) if pids.get(name) is not None]
-    targets.append(Target("loadtest", None, os.getpid()))
+    targets.append(Target("loadtest", None, os.getpid(), children=False))
     progress = _Progress(not args.no_progress, load.requests, f"{n} streams", "req")
 
     async def main() -> tuple[dict, dict]:
@@ -421,7 +431,8 @@ def run(args: argparse.Namespace) -> int:
                                     profile=args.mllm_profile,
                                     fake_delay_s=args.fake_mllm_delay_s,
                                     ready_timeout_s=args.ready_timeout_s,
-                                    replicas=args.mllm_replicas)
+                                    replicas=args.mllm_replicas,
+                                    prepare_workers=args.prepare_workers)
             except (RuntimeError, TimeoutError) as exc:
                 print(f"{PROG}: --start-stack: {exc}", file=sys.stderr)
                 return 1
@@ -435,6 +446,7 @@ def run(args: argparse.Namespace) -> int:
                 target = {"gateway": stack.gateway, "rule": stack.rule,
                           "mllm": _joined(stack.mllms), "mllm_replicas": replicas,
                           "stack": "started by the load test on this machine",
+                          "prepare_workers": args.prepare_workers,
                           "mllm_service": args.stack_mllm}
             else:
                 urls, target = _external(args)

@@ -19,14 +19,28 @@ _LISTEN = "0A"  # TCP state LISTEN in /proc/net/tcp
 
 
 class ProcSample(NamedTuple):
-    """One process at one instant."""
+    """One process, with the processes it started, at one instant."""
 
-    cpu_s: float  # user + system, all threads
-    rss_bytes: int
+    cpu_s: float  # user + system, all threads, of it and its live descendants
+    rss_bytes: int  # of it and its live descendants
 
 
-def sample(pid: int) -> ProcSample | None:
-    """User + system CPU seconds of `pid` (all its threads) and its RSS; None if gone."""
+def sample(pid: int, *, children: bool = True) -> ProcSample | None:
+    """User + system CPU seconds of `pid` (all its threads) and its RSS, each with those of
+    its live descendants unless `children` is false (the gateway's prepare workers, a
+    server's worker processes); None if `pid` is gone."""
+    own = _own(pid)
+    if own is None:
+        return None
+    cpu, rss = own
+    for child in _descendants(pid) if children else ():
+        got = _own(child)
+        if got is not None:
+            cpu, rss = cpu + got[0], rss + got[1]
+    return ProcSample(cpu, rss)
+
+
+def _own(pid: int) -> tuple[float, int] | None:
     try:
         stat = (PROC / str(pid) / "stat").read_text()
     except OSError:
@@ -34,8 +48,19 @@ def sample(pid: int) -> ProcSample | None:
     fields = stat.rsplit(")", 1)[1].split()
     ticks = os.sysconf("SC_CLK_TCK")
     cpu = (int(fields[11]) + int(fields[12])) / ticks  # utime, stime
-    rss = int(fields[21]) * os.sysconf("SC_PAGE_SIZE")
-    return ProcSample(cpu, rss)
+    return cpu, int(fields[21]) * os.sysconf("SC_PAGE_SIZE")
+
+
+def _descendants(pid: int) -> list[int]:
+    found, todo = [], [pid]
+    while todo:
+        parent = todo.pop()
+        with contextlib.suppress(OSError):
+            for task in (PROC / str(parent) / "task").iterdir():
+                children = [int(c) for c in (task / "children").read_text().split()]
+                found.extend(children)
+                todo.extend(children)
+    return found
 
 
 def _listening_inodes(port: int) -> set[str]:

@@ -48,6 +48,14 @@ def _label(profile: dict | None) -> str:
     return profile["label"] if profile else ""
 
 
+def _workers(report: dict) -> str:
+    workers = report["target"].get("prepare_workers")
+    if workers is None:  # a gateway this test did not start
+        return ""
+    return f", gateway with {workers} prepare workers" if workers \
+        else ", gateway calling the rule service"
+
+
 def _mllm_service(report: dict) -> str:
     target = report["target"]
     name = target.get("mllm_service") or "external"
@@ -249,7 +257,7 @@ def render_markdown(report: dict) -> str:
     lines += [
         f"Machine: {machine['description']}.",
         f"Target: gateway {report['target']['gateway']}, MLLM: {_mllm_service(report)}"
-        f" ({report['target']['stack']}).",
+        f" ({report['target']['stack']}){_workers(report)}.",
         f"Load: {cfg['hz']:g} Hz per stream, {cfg['arrivals']} arrivals, {cfg['duration_s']:g} s "
         f"per stream count, budget {budget:g} ms, hazard share {cfg['hazard_share']:g} "
         f"(closing on a stopped car), {cfg['frame_size']} px PNG frames rendered at "

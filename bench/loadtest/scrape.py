@@ -129,6 +129,8 @@ class Target:
     name: str  # gateway, rule, mllm (mllm-0, mllm-1, ... for several replicas), ...
     url: str | None  # base URL; None: not watched over HTTP
     pid: int | None = None  # its local process, when known
+    children: bool = True  # count its live descendants' CPU and memory too (a service's
+    # worker processes; not the load test's, whose children are the stack it started)
 
 
 class Watcher:
@@ -163,7 +165,7 @@ class Watcher:
         now = time.monotonic()
         for target, text in zip(self.targets, texts, strict=True):
             if target.pid is not None:
-                got = procstat.sample(target.pid)
+                got = procstat.sample(target.pid, children=target.children)
                 if got is not None:
                     self._proc[target.name].append((now, got.cpu_s, got.rss_bytes))
             if text is not None:

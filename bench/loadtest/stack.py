@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 
-from cli.up import MLLM_NICE, child_setup, untrained_floor_flags
+from cli.up import MLLM_NICE, PREPARE_WORKERS, child_setup, untrained_floor_flags
 from gateway.replicas import replica_name
 
 __all__ = ["MAX_REPLICAS", "MLLM_KINDS", "Stack", "mllm_service_names", "plan_stack",
@@ -68,7 +68,8 @@ class Stack:
 
 
 def plan_stack(ports: list[int], log_dir: Path, *, mllm: str, replicas: int,
-               profile: str | None, fake_delay_s: float) -> tuple[Plan, list[str], list[str]]:
+               profile: str | None, fake_delay_s: float,
+               prepare_workers: int = PREPARE_WORKERS) -> tuple[Plan, list[str], list[str]]:
     """The commands, in start order, for `ports` (gateway, rule, then one per replica and
     one per proxy: 2 + 2 * replicas); with the replicas' service URLs and the URLs the
     gateway calls for them. Pure."""
@@ -104,14 +105,16 @@ def plan_stack(ports: list[int], log_dir: Path, *, mllm: str, replicas: int,
         or ["--mllm-url", ""]
     plan.append(("gateway", url % gw_port,
                  [*serve, "gateway", "--host", HOST, "--port", str(gw_port), "--rule-url",
-                  url % rule_port, *mllm_flags, "--log-path",
+                  url % rule_port, *mllm_flags, "--prepare-workers", str(prepare_workers),
+                  "--log-path",
                   str(log_dir / "decisions.jsonl"),
                   *untrained_floor_flags(serves_embedded=mllm == "embedded")]))
     return plan, services, upstreams
 
 
 def start_stack(log_dir: Path, *, mllm: str, profile: str | None, fake_delay_s: float,
-                ready_timeout_s: float, replicas: int = 1) -> Stack:
+                ready_timeout_s: float, replicas: int = 1,
+                prepare_workers: int = PREPARE_WORKERS) -> Stack:
     """Start the services (together, the gateway once the rule service is ready, embedded
     replicas after the first is ready: they share its model cache) and wait until each
     answers `/readyz`; stops those started if one fails (RuntimeError / TimeoutError,
@@ -122,7 +125,7 @@ def start_stack(log_dir: Path, *, mllm: str, profile: str | None, fake_delay_s: 
     log_dir.mkdir(parents=True, exist_ok=True)
     plan, services, upstreams = plan_stack(
         free_ports(2 + 2 * replicas), log_dir, mllm=mllm, replicas=replicas, profile=profile,
-        fake_delay_s=fake_delay_s)
+        fake_delay_s=fake_delay_s, prepare_workers=prepare_workers)
     urls = {name: base for name, base, _ in plan}
     stack = Stack(gateway=urls["gateway"], rule=urls["rule"], mllms=tuple(services),
                   mllm_upstreams=tuple(upstreams))

@@ -42,6 +42,8 @@ def _dead_url() -> str:
     (["--start-stack", "--url", "http://127.0.0.1:8100"], "--url"),
     (["--start-stack", "--stack-mllm", "none", "--mllm-profile", "orin"], "--mllm-profile"),
     (["--mllm-replicas", "2"], "--mllm-replicas"),
+    (["--prepare-workers", "0"], "--prepare-workers"),
+    (["--start-stack", "--prepare-workers", "-1"], "--prepare-workers"),
     (["--start-stack", "--mllm-replicas", "0"], "--mllm-replicas"),
     (["--start-stack", "--stack-mllm", "none", "--mllm-replicas", "2"], "--mllm-replicas"),
     (["--mllm-url", "http://127.0.0.1:1", "--mllm-url", "ftp://host:2"], "--mllm-url"),
@@ -158,6 +160,11 @@ def test_the_stack_gives_each_replica_its_own_proxy(tmp_path: Path) -> None:
     assert [name for name, _, _ in plan] == ["rule", "mllm", "gateway"]
     gateway = plan[-1][2]
     assert gateway.count("--mllm-url") == 1 and upstreams == services == ["http://127.0.0.1:3"]
+    assert gateway[gateway.index("--prepare-workers") + 1] == "2"  # as `dual-aeb up`
+    plan, _, _ = plan_stack([1, 2], tmp_path, mllm="none", replicas=1, profile=None,
+                            fake_delay_s=0.1, prepare_workers=0)
+    gateway = plan[-1][2]
+    assert gateway[gateway.index("--prepare-workers") + 1] == "0"
 
 
 def test_two_mllm_replicas_are_each_scraped_and_reported(tmp_path: Path) -> None:

@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 import os
 import socket
+import subprocess
+import sys
 
 import pytest
 
@@ -120,6 +122,26 @@ def test_the_process_behind_a_local_port() -> None:
         assert listening_pid(sock.getsockname()[1]) == os.getpid()
     got = sample(os.getpid())
     assert got is not None and got.cpu_s > 0 and got.rss_bytes > 10 * 2**20
+
+
+def test_a_process_sample_counts_its_live_children() -> None:
+    """A server's worker processes (the gateway's prepare workers) are part of its CPU."""
+    busy = ("import sys, time\nend = time.process_time() + 0.5\n"
+            "while time.process_time() < end: pass\nprint('done', flush=True)\nsys.stdin.read()")
+    before = sample(os.getpid())
+    child = subprocess.Popen([sys.executable, "-c", busy], stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout is not None and child.stdout.readline().strip() == "done"
+        after = sample(os.getpid())
+        assert before is not None and after is not None
+        # the child's 0.5 s are there although this process has not waited for it (this
+        # one was blocked reading meanwhile), unless children are left out
+        assert after.cpu_s - before.cpu_s >= 0.4
+        alone = sample(os.getpid(), children=False)
+        assert alone is not None and alone.cpu_s < after.cpu_s - 0.4
+    finally:
+        child.communicate("")
 
 
 def _report(profile: dict | None, counts: list[int]) -> dict:

@@ -14,6 +14,7 @@ import pytest
 import yaml
 from gw_helpers import REPO
 
+from cli.up import PREPARE_WORKERS
 from gateway.config import GatewaySettings
 
 COMPOSE = REPO / "docker-compose.yml"
@@ -87,6 +88,7 @@ def test_configuration_by_environment_is_valid(services: dict,
     assert (settings.host, settings.port, settings.rule_url) == ("0.0.0.0", 8100,
                                                                  "http://rule:8101")
     assert settings.mllm_urls == ("http://mllm:8102",)
+    assert settings.prepare_workers == PREPARE_WORKERS  # as `dual-aeb up` runs it
     monkeypatch.setenv("DUAL_AEB_GATEWAY_MLLM_URLS", THREE)  # the replicas profile's value
     assert len(GatewaySettings().mllm_urls) == 3
     for name, module, cls in (("rule", "services.rule_aeb.settings", "RuleServiceSettings"),

@@ -408,3 +408,22 @@ def test_only_the_mllm_may_die_before_it_was_ever_ready() -> None:
     world.proc("rule").returncode = 1
     with pytest.raises(StartFailed, match="rule exited with status 1 before it was ready"):
         world.advance(0.2)
+
+
+def test_up_runs_the_gateway_with_its_prepare_workers() -> None:
+    import argparse
+
+    from cli import up
+
+    parser = argparse.ArgumentParser()
+    up.add_arguments(parser)
+
+    def workers(*argv: str) -> str:
+        command = {name: cmd for name, _, cmd in up._children(parser.parse_args(argv))}[
+            "gateway"]
+        return command[command.index("--prepare-workers") + 1]
+
+    assert workers() == str(up.PREPARE_WORKERS) == "2"
+    assert workers("--prepare-workers", "0") == "0"  # through the rule service
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--prepare-workers", "-1"])

@@ -1,0 +1,91 @@
+"""The stateless half of a decide request: its body validated, the input's digest for the
+decision log, and the rule decision. A pure function of the body (and the limits and rule
+configuration), so that it can run anywhere: in the event loop, or in a prepare worker
+(`gateway.prepare_workers`), which hands the loop a `Prepared` instead of a body to parse.
+
+    prepared = prepare(body, limits=Limits(), assess=assess, digest=True)   # None: invalid
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import re
+import time
+from collections.abc import Callable
+from typing import NamedTuple, Protocol
+
+from pydantic import ValidationError
+
+from proto import DecideRequest, Limits, RuleDecision, Scene
+from services.common.http import validate_body
+
+__all__ = ["Prepared", "RequestHead", "budget_hint", "input_digest", "prepare"]
+
+_BUDGET = re.compile(rb'"budget_ms"\s*:\s*(-?[0-9][0-9.eE+-]*)')
+
+
+class RequestHead(Protocol):
+    """What the gateway's stream and MLLM policy read of a request (a `DecideRequest` has
+    it, and so has a `Prepared`): everything but the scene."""
+
+    @property
+    def stream_id(self) -> str: ...
+    @property
+    def timestamp(self) -> float: ...
+    @property
+    def frame(self) -> str | None: ...
+    @property
+    def budget_ms(self) -> float | None: ...
+
+
+class Prepared(NamedTuple):
+    """A validated request without its scene, with the scene's rule decision."""
+
+    stream_id: str
+    timestamp: float  # [s] stream clock
+    frame: str | None
+    budget_ms: float | None
+    rule: RuleDecision
+    rule_ms: float  # [ms] the rule library's own time on the scene
+    digest: str | None  # input_digest of the scene and frame (None: not asked for)
+
+
+def input_digest(scene_json: bytes, frame: str | None) -> str:
+    """SHA-256 of the scene as parsed (its JSON) and the frame, as in the decision log."""
+    digest = hashlib.sha256(scene_json)
+    if frame is not None:
+        digest.update(b"\0")
+        digest.update(frame.encode("ascii", "replace"))
+    return digest.hexdigest()
+
+
+def budget_hint(body: bytes, default_ms: float) -> float:
+    """[ms] the smallest positive `budget_ms` a raw body names anywhere, else `default_ms`:
+    what bounds the wait for its preparation before it is parsed (a key elsewhere in the
+    body can only shorten that wait; the parsed `budget_ms` decides everything after)."""
+    named = []
+    for match in _BUDGET.finditer(body):
+        try:
+            value = float(match.group(1))
+        except ValueError:
+            continue
+        if value > 0 and math.isfinite(value):
+            named.append(value)
+    return min(named) if named else default_ms
+
+
+def prepare(body: bytes, *, limits: Limits, assess: Callable[[Scene], RuleDecision],
+            digest: bool) -> Prepared | None:
+    """`body` as a `Prepared`, or None when it does not validate as a `DecideRequest` under
+    `limits` (a repeated key included): whoever answers it re-parses it to name the field."""
+    try:
+        request = validate_body(body, DecideRequest, limits)
+    except ValidationError:
+        return None
+    hashed = input_digest(request.scene.model_dump_json().encode(), request.frame) \
+        if digest else None
+    t = time.perf_counter()
+    rule = assess(request.scene)
+    return Prepared(request.stream_id, request.timestamp, request.frame, request.budget_ms,
+                    rule, (time.perf_counter() - t) * 1e3, hashed)

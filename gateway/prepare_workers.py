@@ -1,0 +1,317 @@
+"""Prepare workers: processes that do `gateway.prepare.prepare` (body validation, the input's
+digest, the rule decision) beside the gateway's event loop, which keeps what needs one
+place: the streams, the MLLM calls, the arbitration, the decision log and the metrics.
+
+Why: the event loop is one core. Through the rule service a decision costs the loop a full
+parse of the scene, its serialisation and an HTTP call, and the rule service parses it again
+(docs/loadtest.md, "Where a decision's CPU goes"); a worker parses once and decides, and the
+loop only moves bytes.
+
+    workers = PrepareWorkers(2, limits=settings.limits, digest=True)
+    await workers.start(warm_up_body)            # spawned, each answered one body
+    prepared = await workers.prepare(body, timeout_s=0.02)   # None: invalid body
+    await workers.aclose()
+
+Each worker is `python -m gateway.prepare_workers` on one end of a socketpair (inheriting the
+environment, so the rule core reads the rule service's `DUAL_AEB_RULE_CORE__*` settings).
+The loop sends each body with its length and the time (`time.monotonic`, the same clock in
+every process) after which nobody waits for it; the worker answers each in order with a
+length-prefixed pickle: ("ok", Prepared), ("invalid", None), ("error", text) or, for a body
+it reached too late and skipped, ("expired", None), with its time on the body. A body goes
+to the worker that would answer first by the bodies it holds and its mean time per body,
+and to none when none would answer in time (`WorkersBusy`: the caller decides it itself,
+no worker's time spent on an answer nobody waits for); an answer that arrives after its
+request gave up is dropped. A worker that exits fails its outstanding requests with
+`WorkerGone` (the caller decides them itself) and is started again after `RESTART_DELAY_S`.
+A worker whose parent goes away reads end-of-file and exits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import gc
+import logging
+import os
+import pickle
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+from proto import Limits
+
+from .prepare import Prepared, prepare
+
+__all__ = ["RESTART_DELAY_S", "PrepareWorkers", "WorkerGone", "WorkersBusy", "main"]
+
+logger = logging.getLogger("dual_aeb.gateway")
+
+RESTART_DELAY_S = 1.0  # [s] before a worker that exited is started again
+START_TIMEOUT_S = 60.0  # [s] for a new worker to import and answer its first body
+COST_SMOOTHING = 0.2  # weight of the newest body in a worker's running mean time per body
+_HEAD = struct.Struct("!I")  # an answer's length
+_REQUEST = struct.Struct("!Id")  # a body's length, and when it expires (time.monotonic)
+_ROOT = str(Path(__file__).resolve().parents[1])  # where `gateway` is importable from
+
+
+class WorkerGone(Exception):
+    """No worker can take the body, or the one that had it exited or failed on it."""
+
+
+class WorkersBusy(Exception):
+    """Every worker holds more bodies than it can answer within the time given."""
+
+
+class _Worker:
+    """One worker process and the loop's end of its socketpair."""
+
+    def __init__(self, index: int, argv: list[str]) -> None:
+        self.index = index
+        self._argv = argv
+        self._proc: subprocess.Popen[bytes] | None = None
+        self._writer: asyncio.StreamWriter | None = None
+        self.reader: asyncio.Task[None] | None = None
+        self._pending: deque[asyncio.Future[Any]] = deque()
+        self.ready = False  # answered a body since it was started
+        self.starts = 0
+        self.cost_s = 0.0  # [s] running mean of its time per body (wall clock, its own)
+
+    @property
+    def outstanding(self) -> int:
+        return len(self._pending)
+
+    def expected_s(self) -> float:
+        """[s] until it would answer one more body: those it holds, then that one."""
+        return (len(self._pending) + 1) * self.cost_s
+
+    @property
+    def pid(self) -> int | None:
+        return None if self._proc is None else self._proc.pid
+
+    async def start(self) -> None:
+        parent, child = socket.socketpair()
+        try:
+            path = os.pathsep.join(p for p in (_ROOT, os.environ.get("PYTHONPATH")) if p)
+            self._proc = subprocess.Popen(
+                [sys.executable, "-m", "gateway.prepare_workers", "--fd", str(child.fileno()),
+                 *self._argv], pass_fds=(child.fileno(),), stdin=subprocess.DEVNULL,
+                env={**os.environ, "PYTHONPATH": path})
+        except BaseException:
+            parent.close()
+            raise
+        finally:
+            child.close()
+        self.starts += 1
+        reader, self._writer = await asyncio.open_connection(sock=parent)
+        self.reader = asyncio.create_task(self._read(reader))
+
+    def submit(self, body: bytes, *, timeout_s: float,
+               warm_up: bool = False) -> asyncio.Future[Any]:
+        """Send `body`; the future gets the worker's answer, (kind, value). The worker skips
+        the body ("expired") if it reaches it after `timeout_s`. Until it has answered its
+        warm-up body (`warm_up`) a worker takes nothing else."""
+        if self._writer is None or self._writer.is_closing() or not (self.ready or warm_up):
+            raise WorkerGone(f"prepare worker {self.index} is not running")
+        future: asyncio.Future[Any] = asyncio.get_running_loop().create_future()
+        self._pending.append(future)
+        self._writer.write(_REQUEST.pack(len(body), time.monotonic() + timeout_s) + body)
+        return future
+
+    async def _read(self, reader: asyncio.StreamReader) -> None:
+        try:
+            while True:
+                size, = _HEAD.unpack(await reader.readexactly(_HEAD.size))
+                kind, value, busy_s = pickle.loads(await reader.readexactly(size))
+                future = self._pending.popleft()
+                if kind != "expired":
+                    self.cost_s = busy_s if not self.ready \
+                        else self.cost_s + COST_SMOOTHING * (busy_s - self.cost_s)
+                    self.ready = True
+                if not future.done():
+                    future.set_result((kind, value))
+        except (asyncio.IncompleteReadError, ConnectionError, OSError):
+            pass  # it exited (or the loop closed its end)
+        finally:
+            self._gone()
+
+    def _gone(self) -> None:
+        self.ready = False
+        if self._writer is not None:
+            self._writer.close()
+        while self._pending:
+            future = self._pending.popleft()
+            if not future.done():
+                future.set_exception(WorkerGone(f"prepare worker {self.index} exited"))
+        self._reap(wait_s=0.0)
+
+    def _reap(self, wait_s: float) -> None:
+        proc = self._proc
+        if proc is None:
+            return
+        try:
+            proc.wait(timeout=wait_s) if wait_s else proc.poll()
+        except subprocess.TimeoutExpired:
+            pass
+        if proc.returncode is None:
+            proc.kill()
+            proc.wait()
+
+    @property
+    def running(self) -> bool:
+        return self.reader is not None and not self.reader.done()
+
+    async def stop(self) -> None:
+        if self._writer is not None:
+            self._writer.close()  # the worker reads end-of-file and exits
+        if self.reader is not None:
+            await asyncio.gather(self.reader, return_exceptions=True)
+        await asyncio.to_thread(self._reap, 2.0)
+
+
+class PrepareWorkers:
+    """`count` prepare workers under one loop (see the module docstring)."""
+
+    def __init__(self, count: int, *, limits: Limits, digest: bool) -> None:
+        if count < 1:
+            raise ValueError(f"count must be at least 1, got {count}")
+        argv = ["--limits", limits.model_dump_json()] + (["--digest"] if digest else [])
+        self._workers = [_Worker(i, argv) for i in range(count)]
+        self._warm_up_body = b""
+        self._restarts: set[asyncio.Task[None]] = set()
+        self._closing = False
+
+    def __len__(self) -> int:
+        return len(self._workers)
+
+    @property
+    def running(self) -> int:
+        """Workers that are up and have answered since they started."""
+        return sum(w.running and w.ready for w in self._workers)
+
+    @property
+    def pids(self) -> list[int | None]:
+        return [w.pid for w in self._workers]
+
+    async def start(self, warm_up_body: bytes) -> None:
+        """Spawn every worker and wait until each has answered `warm_up_body` (a worker
+        that does not is logged and left to its restarts)."""
+        self._warm_up_body = warm_up_body
+        await asyncio.gather(*(self._start(w) for w in self._workers))
+        for worker in self._workers:
+            task = asyncio.create_task(self._watch(worker))
+            self._restarts.add(task)
+            task.add_done_callback(self._restarts.discard)
+
+    async def _start(self, worker: _Worker) -> None:
+        """Start `worker` and hand it the warm-up body: it takes requests once it answers."""
+        try:
+            await worker.start()
+            async with asyncio.timeout(START_TIMEOUT_S):
+                answer = await worker.submit(self._warm_up_body, timeout_s=START_TIMEOUT_S,
+                                             warm_up=True)
+            if answer[0] != "ok":
+                logger.warning("prepare worker %d refused the warm-up body: %s", worker.index,
+                               answer)
+        except (OSError, TimeoutError, WorkerGone) as exc:
+            logger.warning("prepare worker %d did not start: %s", worker.index, exc)
+
+    async def _watch(self, worker: _Worker) -> None:
+        """Start `worker` again each time it exits, `RESTART_DELAY_S` later."""
+        while not self._closing:
+            if worker.running:
+                assert worker.reader is not None
+                await asyncio.gather(worker.reader, return_exceptions=True)
+                if self._closing:
+                    return
+                logger.warning("prepare worker %d (pid %s) exited; starting it again in %.1f s",
+                               worker.index, worker.pid, RESTART_DELAY_S)
+            await asyncio.sleep(RESTART_DELAY_S)
+            if not self._closing:
+                await self._start(worker)
+
+    async def prepare(self, body: bytes, *, timeout_s: float) -> Prepared | None:
+        """The body's `Prepared`, or None when it does not validate, from the worker that
+        would answer first (by the bodies it holds and its mean time per body). Raises
+        `WorkerGone` (no worker running, or it exited or failed), `WorkersBusy` (none would
+        answer within `timeout_s`: nothing sent) and TimeoutError (none did)."""
+        live = [w for w in self._workers if w.running and w.ready]
+        if not live:
+            raise WorkerGone("no prepare worker is running")
+        worker = min(live, key=_Worker.expected_s)
+        if worker.expected_s() > timeout_s:
+            raise WorkersBusy(f"the quickest prepare worker would answer in "
+                              f"{worker.expected_s() * 1e3:.1f} ms")
+        async with asyncio.timeout(timeout_s):  # (a late answer is dropped on arrival)
+            kind, value = await worker.submit(body, timeout_s=timeout_s)
+        if kind == "ok":
+            return value
+        if kind == "invalid":
+            return None
+        raise WorkerGone(f"prepare worker {worker.index} failed on a body: {value}")
+
+    async def aclose(self) -> None:
+        self._closing = True
+        for task in list(self._restarts):
+            task.cancel()
+        await asyncio.gather(*self._restarts, return_exceptions=True)
+        await asyncio.gather(*(w.stop() for w in self._workers))
+
+
+# -- the worker process --------------------------------------------------------------------
+
+def _serve(sock: socket.socket, limits: Limits, digest: bool) -> None:
+    from services.rule_aeb import assess
+    from services.rule_aeb.settings import RuleServiceSettings
+
+    config = RuleServiceSettings().core
+
+    def decide(scene: Any) -> Any:
+        return assess(scene, config)
+
+    stream = sock.makefile("rb")
+    gc.freeze()  # the imports live as long as the process
+    while True:
+        head = stream.read(_REQUEST.size)
+        if len(head) < _REQUEST.size:
+            return  # the gateway went away
+        size, expiry = _REQUEST.unpack(head)
+        body = stream.read(size)
+        if len(body) < size:
+            return
+        start = time.monotonic()
+        if start > expiry:  # nobody waits for it any more
+            answer: tuple[str, Any, float] = ("expired", None, 0.0)
+        else:
+            try:
+                prepared = prepare(body, limits=limits, assess=decide, digest=digest)
+                answer = ("ok" if prepared is not None else "invalid", prepared,
+                          time.monotonic() - start)
+            except Exception as exc:  # a bug on one body must not end the worker
+                answer = ("error", f"{type(exc).__name__}: {exc}", time.monotonic() - start)
+        out = pickle.dumps(answer, protocol=pickle.HIGHEST_PROTOCOL)
+        sock.sendall(_HEAD.pack(len(out)) + out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m gateway.prepare_workers",
+                                     description="one prepare worker (started by the gateway)")
+    parser.add_argument("--fd", type=int, required=True, help="its end of the socketpair")
+    parser.add_argument("--limits", required=True, help="proto.Limits as JSON")
+    parser.add_argument("--digest", action="store_true", help="hash the inputs for the log")
+    args = parser.parse_args(argv)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C stops the gateway; we follow it
+    sock = socket.socket(fileno=args.fd)
+    with contextlib.suppress(BrokenPipeError, ConnectionResetError), sock:
+        _serve(sock, Limits.model_validate_json(args.limits), args.digest)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,247 @@
+"""Prepare workers: a body's preparation (validation, digest, rule decision) in other processes,
+and the gateway deciding with them: as the loop would, never through the rule service."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import time
+from collections.abc import Awaitable, Callable
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from gw_helpers import FRAME, FakeRule, decide_body, free_port, live
+
+from gateway.clients import LocalRuleClient
+from gateway.config import GatewaySettings
+from gateway.decision_log import DecisionLog, read_log
+from gateway.prepare import Prepared, budget_hint, input_digest, prepare
+from gateway.prepare_workers import PrepareWorkers, WorkerGone, WorkersBusy
+from gateway.service import DecideService
+from proto import Action, DecideRequest, FallbackReason, Limits
+from services.common.http import ServiceError
+from services.rule_aeb import assess
+
+LIMITS = Limits()
+
+
+def body(stream: str, t: float, *, ahead_m: float | None = None, frame: str | None = FRAME,
+         budget_ms: float | None = 50.0) -> bytes:
+    return json.dumps(decide_body(stream, t, ahead_m=ahead_m, frame=frame,
+                                  budget_ms=budget_ms)).encode()
+
+
+def comparable(prepared: Prepared | None) -> Any:
+    """A Prepared without the rule's own timings (they differ run to run)."""
+    assert prepared is not None
+    return prepared._replace(rule=prepared.rule.model_copy(update={"compute_ms": 0.0}),
+                             rule_ms=0.0)
+
+
+def alive(pid: int | None) -> bool:
+    assert pid is not None
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def run(main: Callable[[], Awaitable[None]]) -> None:
+    asyncio.run(main())
+
+
+async def until(condition: Callable[[], bool], timeout_s: float = 30.0) -> None:
+    end = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < end, "condition not met in time"
+        await asyncio.sleep(0.05)
+
+
+def test_prepare_is_the_request_its_digest_and_its_rule_decision() -> None:
+    raw = body("car", 1.5, ahead_m=12.0)
+    request = DecideRequest.model_validate_json(raw)
+    prepared = prepare(raw, limits=LIMITS, assess=assess, digest=True)
+    assert prepared is not None
+    assert (prepared.stream_id, prepared.timestamp, prepared.frame, prepared.budget_ms) == (
+        "car", 1.5, FRAME, 50.0)
+    want = assess(request.scene)
+    assert want.action is not Action.NORMAL  # the car ahead matters
+    assert prepared.rule.model_copy(update={"compute_ms": 0.0}) == \
+        want.model_copy(update={"compute_ms": 0.0})
+    assert prepared.digest == input_digest(request.scene.model_dump_json().encode(), FRAME)
+    assert prepare(raw, limits=LIMITS, assess=assess, digest=False).digest is None  # type: ignore[union-attr]
+
+
+@pytest.mark.parametrize(("raw", "hint"), [
+    (body("car", 1.0, budget_ms=20.0), 20.0),
+    (body("car", 1.0, budget_ms=None), 50.0),  # none named: the gateway's
+    (b'{"budget_ms": 1e1, "scene": {"agents": [{"budget_ms": 30}]}}', 10.0),  # the smallest
+    (b'{"budget_ms": -5, "x": {"budget_ms": "7"}}', 50.0),  # none usable
+])
+def test_the_budget_a_body_names_before_it_is_parsed(raw: bytes, hint: float) -> None:
+    assert budget_hint(raw, 50.0) == hint
+
+
+@pytest.mark.parametrize("raw", [
+    b'{"stream_id": "car", "timestamp": 1.0}',  # no scene
+    b"not json",
+    body("car", 1.0).replace(b'{"stream_id"', b'{"stream_id": "other", "stream_id"', 1),
+])
+def test_prepare_refuses_what_the_route_refuses(raw: bytes) -> None:
+    assert prepare(raw, limits=LIMITS, assess=assess, digest=True) is None
+
+
+def test_workers_prepare_as_the_loop_does_in_processes_of_their_own() -> None:
+    async def main() -> None:
+        workers = PrepareWorkers(2, limits=LIMITS, digest=True)
+        await workers.start(body("warm-up", 0.0))
+        pids = workers.pids
+        assert workers.running == 2 and len(set(pids)) == 2 and os.getpid() not in pids
+        bodies = [body(f"s{i}", float(i), ahead_m=None if i % 3 == 0 else 8.0 + 4 * i)
+                  for i in range(8)]
+        got = await asyncio.gather(*(workers.prepare(b, timeout_s=30.0) for b in bodies))
+        want = [prepare(b, limits=LIMITS, assess=assess, digest=True) for b in bodies]
+        assert [comparable(g) for g in got] == [comparable(w) for w in want]
+        assert await workers.prepare(b"{}", timeout_s=30.0) is None
+        await workers.aclose()
+        assert not any(alive(pid) for pid in pids)
+    run(main)
+
+
+def test_a_body_no_worker_could_answer_in_time_is_not_sent() -> None:
+    async def main() -> None:
+        workers = PrepareWorkers(1, limits=LIMITS, digest=False)
+        await workers.start(body("warm-up", 0.0))
+        (worker,) = workers._workers
+        assert worker.cost_s > 0  # measured on the warm-up body
+        with pytest.raises(WorkersBusy):
+            await workers.prepare(body("car", 1.0), timeout_s=worker.cost_s / 2)
+        assert worker.outstanding == 0
+        await workers.aclose()
+    run(main)
+
+
+def test_an_answer_that_comes_too_late_is_dropped_and_the_next_gets_its_own() -> None:
+    async def main() -> None:
+        workers = PrepareWorkers(1, limits=LIMITS, digest=False)
+        await workers.start(body("warm-up", 0.0))
+        (worker,) = workers._workers
+        worker.cost_s = 0.0  # an estimate that proves wrong: the body is sent
+        with pytest.raises(TimeoutError):
+            await workers.prepare(body("first", 1.0), timeout_s=1e-6)
+        second = await workers.prepare(body("second", 2.0), timeout_s=30.0)
+        assert second is not None and second.stream_id == "second"
+        assert worker.outstanding == 0
+        await workers.aclose()
+    run(main)
+
+
+def test_a_worker_that_dies_fails_its_request_and_is_started_again() -> None:
+    async def main() -> None:
+        workers = PrepareWorkers(1, limits=LIMITS, digest=False)
+        await workers.start(body("warm-up", 0.0))
+        pid = workers.pids[0]
+        os.kill(pid, signal.SIGKILL)  # type: ignore[arg-type]
+        with pytest.raises(WorkerGone):
+            await workers.prepare(body("car", 1.0), timeout_s=30.0)
+        await until(lambda: workers.running == 1)
+        assert workers.pids[0] != pid and not alive(pid)
+        again = await workers.prepare(body("car", 1.0), timeout_s=30.0)
+        assert again is not None and again.stream_id == "car"
+        await workers.aclose()
+    run(main)
+
+
+def test_the_service_decides_bodies_with_its_workers_and_falls_back_in_the_loop(
+        tmp_path: Path) -> None:
+    async def main() -> None:
+        rule = FakeRule()  # the rule service's client: must not be called
+        workers = PrepareWorkers(1, limits=LIMITS, digest=True)
+        svc = DecideService(GatewaySettings(log_path=None), rule=rule,
+                            local_rule=LocalRuleClient(), mllm=None,
+                            log=DecisionLog(tmp_path / "d.jsonl"), prepare_workers=workers)
+        await svc.warm_up(DecideRequest.model_validate_json(body("x", 0.0)).scene)
+        assert svc.health()["prepare_workers"] == {"running": 1, "configured": 1}
+        assert svc.health()["status"] == "ready"
+        raw = body("car", 1.0, ahead_m=12.0)
+        decided = await svc.decide_body(raw)
+        assert decided is not None
+        want = assess(DecideRequest.model_validate_json(raw).scene)
+        assert decided.response.rule.action is want.action is decided.response.action
+        assert decided.response.fallback_reason is None
+        assert await svc.decide_body(b'{"stream_id": "car"}') is None  # the route names it
+        with pytest.raises(ServiceError) as refused:  # another client's stream
+            await svc.decide_body(body("car", 1.1), client="someone-else")
+        assert refused.value.status == 403
+        os.kill(workers.pids[0], signal.SIGKILL)  # type: ignore[arg-type]
+        late = await svc.decide_body(body("car", 1.2, ahead_m=12.0))
+        assert late is not None
+        assert late.response.fallback_reason is FallbackReason.RULE_SERVICE_UNAVAILABLE
+        assert late.response.rule.action is want.action
+        assert svc.health()["status"] == "degraded"
+        await svc.aclose()
+        assert rule.calls == 0
+        records = read_log(tmp_path / "d.jsonl")
+        scene_json = DecideRequest.model_validate_json(raw).scene.model_dump_json().encode()
+        assert records[0]["input_sha256"] == input_digest(scene_json, FRAME)
+        assert [r["rule"]["in_process"] for r in records] == [False, True]
+        metrics = svc.metrics.registry.get_sample_value
+        # (the refused body too: its worker answered, the stream refused it)
+        assert metrics("dual_aeb_gateway_rule_calls_total", {"outcome": "ok"}) == 2
+        assert metrics("dual_aeb_gateway_rule_calls_total", {"outcome": "error"}) == 1
+    run(main)
+
+
+def test_a_short_budget_leaves_no_time_for_a_worker_and_the_loop_decides() -> None:
+    """The budget the body names bounds the wait: with the gateway's 50 ms a worker would
+    have answered; with 11 ms (5 ms margin, 5 ms reserve) none can."""
+    async def main() -> None:
+        workers = PrepareWorkers(1, limits=LIMITS, digest=False)
+        svc = DecideService(GatewaySettings(log_path=None), rule=FakeRule(),
+                            local_rule=LocalRuleClient(), mllm=None, prepare_workers=workers)
+        await svc.warm_up(DecideRequest.model_validate_json(body("x", 0.0)).scene)
+        normal = await svc.decide_body(body("car", 1.0))
+        short = await svc.decide_body(body("car", 1.1, budget_ms=11.0))
+        await svc.aclose()
+        assert normal is not None and normal.response.fallback_reason is None
+        assert short is not None
+        assert short.response.fallback_reason is FallbackReason.RULE_SERVICE_UNAVAILABLE
+        metrics = svc.metrics.registry.get_sample_value
+        assert sum(metrics("dual_aeb_gateway_rule_calls_total", {"outcome": o}) or 0
+                   for o in ("busy", "no_time")) == 1
+    run(main)
+
+
+def test_a_live_gateway_with_prepare_workers_needs_no_rule_service(tmp_path: Path) -> None:
+    port = free_port()
+    dead = free_port()  # nothing listens there: a rule call would fail
+    args = ["cli.main", "serve", "gateway", "--host", "127.0.0.1", "--port", str(port),
+            "--rule-url", f"http://127.0.0.1:{dead}", "--mllm-url", "", "--prepare-workers", "2",
+            "--log-path", str(tmp_path / "d.jsonl")]
+    url = f"http://127.0.0.1:{port}"
+    want = assess(DecideRequest.model_validate_json(body("car", 0.0, ahead_m=12.0)).scene)
+    with live(args, port, timeout_s=60.0) as proc, httpx.Client(base_url=url) as client:
+        ready = client.get("/readyz").json()
+        assert ready["prepare_workers"] == {"running": 2, "configured": 2}
+        answers = [client.post("/v1/decide", content=body("car", 0.1 * i, ahead_m=12.0),
+                               headers={"content-type": "application/json"})
+                   for i in range(10)]
+        assert {a.status_code for a in answers} == {200}
+        assert {a.json()["fallback_reason"] for a in answers} == {None}
+        assert {a.json()["rule"]["action"] for a in answers} == {want.action.value}
+        bad = client.post("/v1/decide", content=b'{"stream_id": "car", "timestamp": 2.0}',
+                          headers={"content-type": "application/json"})
+        assert bad.status_code == 422 and ["body", "scene"] in [
+            e["loc"] for e in bad.json()["detail"]]
+        children = [int(p) for p in Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
+                    .read_text().split()]
+        assert len(children) == 2
+    end = time.monotonic() + 10.0  # they leave with the gateway
+    while any(alive(pid) for pid in children):
+        assert time.monotonic() < end, "prepare workers outlived the gateway"
+        time.sleep(0.05)
