@@ -19,11 +19,13 @@ every process) after which nobody waits for it; the worker answers each in order
 length-prefixed pickle: ("ok", Prepared), ("invalid", None), ("error", text) or, for a body
 it reached too late and skipped, ("expired", None), with its time on the body. A body goes
 to the worker that would answer first by the bodies it holds and its mean time per body,
-and to none when none would answer in time (`WorkersBusy`: the caller decides it itself,
-no worker's time spent on an answer nobody waits for); an answer that arrives after its
-request gave up is dropped. A worker that exits fails its outstanding requests with
-`WorkerGone` (the caller decides them itself) and is started again after `RESTART_DELAY_S`.
-A worker whose parent goes away reads end-of-file and exits.
+and to none when every worker already holds `max_held` bodies or none would answer in time
+(`WorkersBusy`: the caller prepares it itself). So no queue builds up behind a worker the
+CPU does not run (the event loop shares the work instead), and no worker's time goes to an
+answer nobody waits for; an answer that arrives after its request gave up is dropped. A
+worker that exits fails its outstanding requests with `WorkerGone` (the caller decides them
+itself) and is started again after `RESTART_DELAY_S`. A worker whose parent goes away reads
+end-of-file and exits.
 """
 
 from __future__ import annotations
@@ -56,6 +58,7 @@ logger = logging.getLogger("dual_aeb.gateway")
 RESTART_DELAY_S = 1.0  # [s] before a worker that exited is started again
 START_TIMEOUT_S = 60.0  # [s] for a new worker to import and answer its first body
 COST_SMOOTHING = 0.2  # weight of the newest body in a worker's running mean time per body
+MAX_HELD = 1  # bodies a worker holds at most: one at a time, the loop prepares the rest
 _HEAD = struct.Struct("!I")  # an answer's length
 _REQUEST = struct.Struct("!Id")  # a body's length, and when it expires (time.monotonic)
 _ROOT = str(Path(__file__).resolve().parents[1])  # where `gateway` is importable from
@@ -66,7 +69,7 @@ class WorkerGone(Exception):
 
 
 class WorkersBusy(Exception):
-    """Every worker holds more bodies than it can answer within the time given."""
+    """Every worker holds `max_held` bodies, or more than it can answer in the time given."""
 
 
 class _Worker:
@@ -178,9 +181,11 @@ class _Worker:
 class PrepareWorkers:
     """`count` prepare workers under one loop (see the module docstring)."""
 
-    def __init__(self, count: int, *, limits: Limits, digest: bool) -> None:
-        if count < 1:
-            raise ValueError(f"count must be at least 1, got {count}")
+    def __init__(self, count: int, *, limits: Limits, digest: bool,
+                 max_held: int = MAX_HELD) -> None:
+        if count < 1 or max_held < 1:
+            raise ValueError(f"count and max_held must be at least 1, got {count}, {max_held}")
+        self._max_held = max_held
         argv = ["--limits", limits.model_dump_json()] + (["--digest"] if digest else [])
         self._workers = [_Worker(i, argv) for i in range(count)]
         self._warm_up_body = b""
@@ -239,12 +244,15 @@ class PrepareWorkers:
     async def prepare(self, body: bytes, *, timeout_s: float) -> Prepared | None:
         """The body's `Prepared`, or None when it does not validate, from the worker that
         would answer first (by the bodies it holds and its mean time per body). Raises
-        `WorkerGone` (no worker running, or it exited or failed), `WorkersBusy` (none would
-        answer within `timeout_s`: nothing sent) and TimeoutError (none did)."""
+        `WorkerGone` (no worker running, or it exited or failed), `WorkersBusy` (each holds
+        `max_held` bodies, or none would answer within `timeout_s`: nothing sent) and
+        TimeoutError (none did)."""
         live = [w for w in self._workers if w.running and w.ready]
         if not live:
             raise WorkerGone("no prepare worker is running")
         worker = min(live, key=_Worker.expected_s)
+        if worker.outstanding >= self._max_held:
+            raise WorkersBusy(f"every prepare worker holds {self._max_held} bodies")
         if worker.expected_s() > timeout_s:
             raise WorkersBusy(f"the quickest prepare worker would answer in "
                               f"{worker.expected_s() * 1e3:.1f} ms")

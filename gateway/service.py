@@ -270,9 +270,10 @@ class DecideService:
         validate (the caller answers it, naming the field), ValidationError / ServiceError
         as `check_request` raises. The wait for a worker lasts at most until the deadline
         less `local_rule_reserve_ms` (the budget the body names, read before it is parsed:
-        `gateway.prepare.budget_hint`); if no worker would answer or does answer in time,
-        or one fails, this loop parses the body and the rule library decides here
-        (`rule_service_unavailable`)."""
+        `gateway.prepare.budget_hint`). When every worker is busy (`WorkersBusy`) this loop
+        prepares the body itself, the same library on the same settings, as a share of the
+        work (no fallback reason); when none is running, one fails or none answers in time,
+        it does so as a fallback (`rule_service_unavailable`)."""
         assert self._workers is not None, "decide_body needs prepare workers"
         t0 = self._clock() if received_at is None else received_at
         s = self.settings
@@ -305,9 +306,9 @@ class DecideService:
         rule = self._local.assess_now(request.scene)
         digest = None if self._log is None \
             else input_digest(request.scene.model_dump_json().encode(), request.frame)
-        return await self._decide(request, rule, (self._clock() - t) * 1e3,
-                                  FallbackReason.RULE_SERVICE_UNAVAILABLE, digest, t0,
-                                  client_request_id, client)
+        fallback = None if outcome == "busy" else FallbackReason.RULE_SERVICE_UNAVAILABLE
+        return await self._decide(request, rule, (self._clock() - t) * 1e3, fallback, digest,
+                                  t0, client_request_id, client, in_process=True)
 
     def _deadline(self, request: RequestHead, t0: float) -> float:
         return t0 + (self._budget_ms(request) - self.settings.margin_ms) / 1e3
@@ -317,8 +318,13 @@ class DecideService:
 
     async def _decide(self, request: RequestHead, rule: RuleDecision, rule_ms: float,
                       rule_fallback: FallbackReason | None, digest: str | None, t0: float,
-                      client_request_id: str | None, client: str | None) -> Decided:
-        """Everything after the rule decision: stream state, MLLM path, arbitration, log."""
+                      client_request_id: str | None, client: str | None, *,
+                      in_process: bool | None = None) -> Decided:
+        """Everything after the rule decision: stream state, MLLM path, arbitration, log.
+        `in_process`: the rule decision was made in this loop (default: when it is a
+        fallback)."""
+        if in_process is None:
+            in_process = rule_fallback is not None
         decision_id = uuid.uuid4().hex
         budget_ms = self._budget_ms(request)
         deadline = self._deadline(request, t0)
@@ -348,7 +354,7 @@ class DecideService:
         if self._log is not None:
             assert digest is not None
             record = self._record(request, response, decision_id, client_request_id,
-                                  digest, budget_ms, rule_fallback is not None, path, final)
+                                  digest, budget_ms, in_process, path, final)
             try:
                 self._log.append(record)
             except OSError as exc:  # a full disk must not withhold a braking decision

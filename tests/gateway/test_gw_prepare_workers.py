@@ -22,7 +22,7 @@ from gateway.decision_log import DecisionLog, read_log
 from gateway.prepare import Prepared, budget_hint, input_digest, prepare
 from gateway.prepare_workers import PrepareWorkers, WorkerGone, WorkersBusy
 from gateway.service import DecideService
-from proto import Action, DecideRequest, FallbackReason, Limits
+from proto import Action, DecideRequest, DecideResponse, FallbackReason, Limits
 from services.common.http import ServiceError
 from services.rule_aeb import assess
 
@@ -98,7 +98,7 @@ def test_prepare_refuses_what_the_route_refuses(raw: bytes) -> None:
 
 def test_workers_prepare_as_the_loop_does_in_processes_of_their_own() -> None:
     async def main() -> None:
-        workers = PrepareWorkers(2, limits=LIMITS, digest=True)
+        workers = PrepareWorkers(2, limits=LIMITS, digest=True, max_held=8)
         await workers.start(body("warm-up", 0.0))
         pids = workers.pids
         assert workers.running == 2 and len(set(pids)) == 2 and os.getpid() not in pids
@@ -128,7 +128,7 @@ def test_a_body_no_worker_could_answer_in_time_is_not_sent() -> None:
 
 def test_an_answer_that_comes_too_late_is_dropped_and_the_next_gets_its_own() -> None:
     async def main() -> None:
-        workers = PrepareWorkers(1, limits=LIMITS, digest=False)
+        workers = PrepareWorkers(1, limits=LIMITS, digest=False, max_held=2)
         await workers.start(body("warm-up", 0.0))
         (worker,) = workers._workers
         worker.cost_s = 0.0  # an estimate that proves wrong: the body is sent
@@ -137,6 +137,20 @@ def test_an_answer_that_comes_too_late_is_dropped_and_the_next_gets_its_own() ->
         second = await workers.prepare(body("second", 2.0), timeout_s=30.0)
         assert second is not None and second.stream_id == "second"
         assert worker.outstanding == 0
+        await workers.aclose()
+    run(main)
+
+
+def test_a_worker_skips_a_body_nobody_waits_for_any_more() -> None:
+    async def main() -> None:
+        workers = PrepareWorkers(1, limits=LIMITS, digest=False)
+        await workers.start(body("warm-up", 0.0))
+        (worker,) = workers._workers
+        cost = worker.cost_s
+        assert await worker.submit(body("car", 1.0), timeout_s=-1.0) == ("expired", None)
+        assert worker.cost_s == cost  # a skipped body says nothing of its time per body
+        kind, prepared = await worker.submit(body("car", 1.0), timeout_s=30.0)
+        assert kind == "ok" and prepared.stream_id == "car"
         await workers.aclose()
     run(main)
 
@@ -197,23 +211,52 @@ def test_the_service_decides_bodies_with_its_workers_and_falls_back_in_the_loop(
     run(main)
 
 
-def test_a_short_budget_leaves_no_time_for_a_worker_and_the_loop_decides() -> None:
+def test_a_short_budget_leaves_no_time_for_a_worker_and_the_loop_decides(
+        tmp_path: Path) -> None:
     """The budget the body names bounds the wait: with the gateway's 50 ms a worker would
     have answered; with 11 ms (5 ms margin, 5 ms reserve) none can."""
     async def main() -> None:
-        workers = PrepareWorkers(1, limits=LIMITS, digest=False)
+        workers = PrepareWorkers(1, limits=LIMITS, digest=True)
         svc = DecideService(GatewaySettings(log_path=None), rule=FakeRule(),
-                            local_rule=LocalRuleClient(), mllm=None, prepare_workers=workers)
+                            local_rule=LocalRuleClient(), mllm=None,
+                            log=DecisionLog(tmp_path / "d.jsonl"), prepare_workers=workers)
         await svc.warm_up(DecideRequest.model_validate_json(body("x", 0.0)).scene)
-        normal = await svc.decide_body(body("car", 1.0))
-        short = await svc.decide_body(body("car", 1.1, budget_ms=11.0))
+        assert await svc.decide_body(body("car", 1.0)) is not None
+        assert await svc.decide_body(body("car", 1.1, budget_ms=11.0)) is not None
         await svc.aclose()
-        assert normal is not None and normal.response.fallback_reason is None
-        assert short is not None
-        assert short.response.fallback_reason is FallbackReason.RULE_SERVICE_UNAVAILABLE
+        assert [r["rule"]["in_process"] for r in read_log(tmp_path / "d.jsonl")] == [
+            False, True]
         metrics = svc.metrics.registry.get_sample_value
         assert sum(metrics("dual_aeb_gateway_rule_calls_total", {"outcome": o}) or 0
                    for o in ("busy", "no_time")) == 1
+    run(main)
+
+
+def test_with_every_worker_busy_the_loop_shares_the_work(tmp_path: Path) -> None:
+    """One worker holding one body: a second body at the same time is prepared by the loop
+    itself, the same decision, no fallback reason, nothing queued behind the worker."""
+    async def main() -> None:
+        workers = PrepareWorkers(1, limits=LIMITS, digest=True)
+        svc = DecideService(GatewaySettings(log_path=None), rule=FakeRule(),
+                            local_rule=LocalRuleClient(), mllm=None,
+                            log=DecisionLog(tmp_path / "d.jsonl"), prepare_workers=workers)
+        await svc.warm_up(DecideRequest.model_validate_json(body("x", 0.0)).scene)
+        first, second = await asyncio.gather(svc.decide_body(body("a", 1.0, ahead_m=12.0)),
+                                             svc.decide_body(body("b", 1.0, ahead_m=12.0)))
+        await svc.aclose()
+        assert first is not None and second is not None
+        def decision(response: DecideResponse) -> DecideResponse:  # without its timings
+            return response.model_copy(update={
+                "rule": response.rule.model_copy(update={"compute_ms": 0.0}),
+                "timings_ms": None})
+
+        assert decision(first.response) == decision(second.response)
+        assert {first.response.fallback_reason, second.response.fallback_reason} == {None}
+        by_stream = {r["stream_id"]: r["rule"]["in_process"]
+                     for r in read_log(tmp_path / "d.jsonl")}
+        assert by_stream == {"a": False, "b": True}
+        metrics = svc.metrics.registry.get_sample_value
+        assert metrics("dual_aeb_gateway_rule_calls_total", {"outcome": "busy"}) == 1
     run(main)
 
 
