@@ -20,9 +20,9 @@ length-prefixed pickle: ("ok", Prepared), ("invalid", None), ("error", text) or,
 it reached too late and skipped, ("expired", None), with its time on the body. A body goes
 to the worker that would answer first by the bodies it holds and its mean time per body,
 and to none when every worker already holds `max_held` bodies or none would answer in time
-(`WorkersBusy`: the caller prepares it itself). So no queue builds up behind a worker the
-CPU does not run (the event loop shares the work instead), and no worker's time goes to an
-answer nobody waits for; an answer that arrives after its request gave up is dropped. A
+(`WorkersBusy`: the caller prepares it itself). So no long queue builds up behind a worker
+the CPU does not run (the event loop shares the work instead), and no worker's time goes to
+an answer nobody waits for; an answer that arrives after its request gave up is dropped. A
 worker that exits fails its outstanding requests with `WorkerGone` (the caller decides them
 itself) and is started again after `RESTART_DELAY_S`. A worker whose parent goes away reads
 end-of-file and exits.
@@ -58,7 +58,7 @@ logger = logging.getLogger("dual_aeb.gateway")
 RESTART_DELAY_S = 1.0  # [s] before a worker that exited is started again
 START_TIMEOUT_S = 60.0  # [s] for a new worker to import and answer its first body
 COST_SMOOTHING = 0.2  # weight of the newest body in a worker's running mean time per body
-MAX_HELD = 1  # bodies a worker holds at most: one at a time, the loop prepares the rest
+MAX_HELD = 4  # bodies a worker holds at most (about 10 ms of work); past it the loop prepares
 _HEAD = struct.Struct("!I")  # an answer's length
 _REQUEST = struct.Struct("!Id")  # a body's length, and when it expires (time.monotonic)
 _ROOT = str(Path(__file__).resolve().parents[1])  # where `gateway` is importable from
