@@ -13,7 +13,11 @@ loop only moves bytes.
     await workers.aclose()
 
 Each worker is `python -m gateway.prepare_workers` on one end of a socketpair (inheriting the
-environment, so the rule core reads the rule service's `DUAL_AEB_RULE_CORE__*` settings).
+environment, so the rule core reads the rule service's `DUAL_AEB_RULE_CORE__*` settings), in
+a session of its own: Linux shares CPU time between sessions first (autogroups), and a
+worker that sleeps between bodies, inside the gateway's session, would get that session's
+share only on the CPU where the session has been busy, against an MLLM computing steadily
+in its own.
 The loop sends each body with its length and the time (`time.monotonic`, the same clock in
 every process) after which nobody waits for it; the worker answers each in order with a
 length-prefixed pickle: ("ok", Prepared), ("invalid", None), ("error", text) or, for a body
@@ -105,7 +109,7 @@ class _Worker:
             self._proc = subprocess.Popen(
                 [sys.executable, "-m", "gateway.prepare_workers", "--fd", str(child.fileno()),
                  *self._argv], pass_fds=(child.fileno(),), stdin=subprocess.DEVNULL,
-                env={**os.environ, "PYTHONPATH": path})
+                env={**os.environ, "PYTHONPATH": path}, start_new_session=True)
         except BaseException:
             parent.close()
             raise

@@ -103,6 +103,8 @@ def test_workers_prepare_as_the_loop_does_in_processes_of_their_own() -> None:
         await workers.start(body("warm-up", 0.0))
         pids = workers.pids
         assert workers.running == 2 and len(set(pids)) == 2 and os.getpid() not in pids
+        # each in a session (an autogroup) of its own, not sharing the gateway's CPU share
+        assert [os.getsid(pid) for pid in pids] == pids  # type: ignore[arg-type]
         bodies = [body(f"s{i}", float(i), ahead_m=None if i % 3 == 0 else 8.0 + 4 * i)
                   for i in range(8)]
         got = await asyncio.gather(*(workers.prepare(b, timeout_s=30.0) for b in bodies))
