@@ -119,13 +119,8 @@ class GatewaySettings(BaseSettings):
     prepare_workers: int = Field(
         0, ge=0, le=64, description="processes beside the event loop that parse each "
         "/v1/decide body and make its rule decision with the rule library "
-        "(gateway.prepare_workers) when the loop is busy (prepare_inline_below), and the rule "
-        "service is not called; 0: the loop parses and the rule service decides")
-    prepare_inline_below: float = Field(
-        0.6, ge=0, le=1, description="with prepare workers: the event loop prepares a body "
-        "itself while its own recent CPU use is below this share of a core (one process, "
-        "nothing to wake: the cheapest way while the loop has room), and hands bodies to the "
-        "workers above it; 0: always the workers")
+        "(gateway.prepare_workers), so that the loop parses nothing and the rule service is not "
+        "called; 0: the loop parses and the rule service decides")
     rule_client: Literal["fast", "httpx"] = Field(
         "fast", description="fast: the minimal keep-alive HTTP/1.1 client (gateway.http11, "
         "a fraction of httpx's CPU per call: bench/rule_transports.py); httpx: "

@@ -70,7 +70,6 @@ from .clients import LocalRuleClient, MllmClient, RuleClient, UpstreamError
 from .config import GatewaySettings
 from .decision_log import DecisionLog
 from .latency import LatencyEstimate, expected_in
-from .loop_load import LoopLoad
 from .metrics import GatewayMetrics
 from .prepare import RequestHead, budget_hint, input_digest
 from .prepare_workers import PrepareWorkers, WorkerGone, WorkersBusy
@@ -150,7 +149,6 @@ class DecideService:
         self._rule = rule
         self._local = local_rule
         self._workers = prepare_workers
-        self._loop_load = LoopLoad()
         self._log = log
         self._clock = clock
         self._arbitration = settings.arbitration
@@ -272,23 +270,19 @@ class DecideService:
         validate (the caller answers it, naming the field), ValidationError / ServiceError
         as `check_request` raises.
 
-        While this loop's recent CPU use is below `prepare_inline_below` it parses the body
-        and makes the rule decision itself (`inline`); otherwise a worker does, waited for at
-        most until the deadline less `local_rule_reserve_ms` (under the budget the body
-        names, read before it is parsed: `gateway.prepare.budget_hint`). When every worker
-        is busy (`busy`) the loop prepares the body after all; both are shares of the work,
-        the same library on the same settings, with no fallback reason. When no worker is
-        running, one fails or none answers in time, the loop does so as a fallback
-        (`rule_service_unavailable`)."""
+        A worker parses the body and makes the rule decision, waited for at most until the
+        deadline less `local_rule_reserve_ms` (under the budget the body names, read before
+        it is parsed: `gateway.prepare.budget_hint`). When every worker is busy (`busy`) this
+        loop does it itself, a share of the work, the same library on the same settings, with
+        no fallback reason; when no worker is running, one fails or none answers in time, it
+        does so as a fallback (`rule_service_unavailable`)."""
         assert self._workers is not None, "decide_body needs prepare workers"
         t0 = self._clock() if received_at is None else received_at
         s = self.settings
         t = self._clock()
         timeout = ((t0 - t) * 1e3 + budget_hint(body, s.budget_ms) - s.margin_ms
                    - s.local_rule_reserve_ms) / 1e3
-        if self._loop_load.fraction() < s.prepare_inline_below:
-            outcome = "inline"
-        elif timeout <= 0:
+        if timeout <= 0:
             outcome = "no_time"
         else:
             try:
@@ -315,8 +309,7 @@ class DecideService:
         rule = self._local.assess_now(request.scene)
         digest = None if self._log is None \
             else input_digest(request.scene.model_dump_json().encode(), request.frame)
-        fallback = None if outcome in ("inline", "busy") \
-            else FallbackReason.RULE_SERVICE_UNAVAILABLE
+        fallback = None if outcome == "busy" else FallbackReason.RULE_SERVICE_UNAVAILABLE
         return await self._decide(request, rule, (self._clock() - t) * 1e3, fallback, digest,
                                   t0, client_request_id, client, in_process=True)
 

@@ -19,7 +19,6 @@ from gw_helpers import FRAME, FakeRule, decide_body, free_port, live
 from gateway.clients import LocalRuleClient
 from gateway.config import GatewaySettings
 from gateway.decision_log import DecisionLog, read_log
-from gateway.loop_load import LoopLoad
 from gateway.prepare import Prepared, budget_hint, input_digest, prepare
 from gateway.prepare_workers import PrepareWorkers, WorkerGone, WorkersBusy
 from gateway.service import DecideService
@@ -179,7 +178,7 @@ def test_the_service_decides_bodies_with_its_workers_and_falls_back_in_the_loop(
     async def main() -> None:
         rule = FakeRule()  # the rule service's client: must not be called
         workers = PrepareWorkers(1, limits=LIMITS, digest=True)
-        svc = DecideService(GatewaySettings(log_path=None, prepare_inline_below=0), rule=rule,
+        svc = DecideService(GatewaySettings(log_path=None), rule=rule,
                             local_rule=LocalRuleClient(), mllm=None,
                             log=DecisionLog(tmp_path / "d.jsonl"), prepare_workers=workers)
         await svc.warm_up(DecideRequest.model_validate_json(body("x", 0.0)).scene)
@@ -220,7 +219,7 @@ def test_a_short_budget_leaves_no_time_for_a_worker_and_the_loop_decides(
     with 10 ms (5 ms margin, 5 ms reserve) there is no time to send it one."""
     async def main() -> None:
         workers = PrepareWorkers(1, limits=LIMITS, digest=True)
-        svc = DecideService(GatewaySettings(log_path=None, prepare_inline_below=0),
+        svc = DecideService(GatewaySettings(log_path=None),
                             rule=FakeRule(), local_rule=LocalRuleClient(), mllm=None,
                             log=DecisionLog(tmp_path / "d.jsonl"), prepare_workers=workers)
         await svc.warm_up(DecideRequest.model_validate_json(body("x", 0.0)).scene)
@@ -241,7 +240,7 @@ def test_with_every_worker_busy_the_loop_shares_the_work(tmp_path: Path) -> None
     itself, the same decision, no fallback reason, nothing queued behind the worker."""
     async def main() -> None:
         workers = PrepareWorkers(1, limits=LIMITS, digest=True, max_held=1)
-        svc = DecideService(GatewaySettings(log_path=None, prepare_inline_below=0),
+        svc = DecideService(GatewaySettings(log_path=None),
                             rule=FakeRule(),
                             local_rule=LocalRuleClient(), mllm=None,
                             log=DecisionLog(tmp_path / "d.jsonl"), prepare_workers=workers)
@@ -265,55 +264,11 @@ def test_with_every_worker_busy_the_loop_shares_the_work(tmp_path: Path) -> None
     run(main)
 
 
-def test_a_loop_with_room_prepares_bodies_itself(tmp_path: Path) -> None:
-    """Below `prepare_inline_below` the loop parses and decides in place: the same decision,
-    no fallback reason, no worker woken."""
-    async def main() -> None:
-        workers = PrepareWorkers(1, limits=LIMITS, digest=True)
-        svc = DecideService(GatewaySettings(log_path=None, prepare_inline_below=1.0),
-                            rule=FakeRule(), local_rule=LocalRuleClient(), mllm=None,
-                            log=DecisionLog(tmp_path / "d.jsonl"), prepare_workers=workers)
-        await svc.warm_up(DecideRequest.model_validate_json(body("x", 0.0)).scene)
-        (worker,) = workers._workers
-        cost = worker.cost_s
-        raw = body("car", 1.0, ahead_m=12.0)
-        decided = await svc.decide_body(raw)
-        assert await svc.decide_body(b'{"stream_id": "car"}') is None
-        await svc.aclose()
-        assert decided is not None and decided.response.fallback_reason is None
-        want = assess(DecideRequest.model_validate_json(raw).scene)
-        assert decided.response.rule.action is want.action
-        assert worker.cost_s == cost  # it answered the warm-up body only
-        (record,) = read_log(tmp_path / "d.jsonl")
-        assert record["rule"]["in_process"] is True
-        scene_json = DecideRequest.model_validate_json(raw).scene.model_dump_json().encode()
-        assert record["input_sha256"] == input_digest(scene_json, FRAME)
-        metrics = svc.metrics.registry.get_sample_value
-        assert metrics("dual_aeb_gateway_rule_calls_total", {"outcome": "inline"}) == 2
-    run(main)
-
-
-def test_the_loop_load_is_its_cpu_share_over_recent_windows() -> None:
-    clock = {"wall": 0.0, "cpu": 0.0}
-    load = LoopLoad(window_s=0.1, smoothing=0.5, wall=lambda: clock["wall"],
-                    cpu=lambda: clock["cpu"])
-    assert load.fraction() == 0.0
-    clock.update(wall=0.05, cpu=0.05)
-    assert load.fraction() == 0.0  # inside the window: the mean so far
-    clock.update(wall=0.1, cpu=0.1)  # a whole window busy
-    assert load.fraction() == pytest.approx(0.5)
-    clock.update(wall=0.2, cpu=0.2)
-    assert load.fraction() == pytest.approx(0.75)
-    clock.update(wall=10.0)  # a long idle stretch weighs as many idle windows
-    assert load.fraction() == 0.0
-
-
 def test_a_live_gateway_with_prepare_workers_needs_no_rule_service(tmp_path: Path) -> None:
     port = free_port()
     dead = free_port()  # nothing listens there: a rule call would fail
     args = ["cli.main", "serve", "gateway", "--host", "127.0.0.1", "--port", str(port),
             "--rule-url", f"http://127.0.0.1:{dead}", "--mllm-url", "", "--prepare-workers", "2",
-            "--prepare-inline-below", "0",
             "--log-path", str(tmp_path / "d.jsonl")]
     url = f"http://127.0.0.1:{port}"
     want = assess(DecideRequest.model_validate_json(body("car", 0.0, ahead_m=12.0)).scene)
