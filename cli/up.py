@@ -5,6 +5,11 @@ keep them up.
     dual-aeb up --model DIR          # the MLLM serves DIR instead of the embedded tiny model
     dual-aeb up --no-mllm            # rule path only
     dual-aeb up --rule-workers 2     # the rule service with two worker processes on its port
+    dual-aeb up --prepare-workers 0  # the gateway calls the rule service for every decision
+
+The gateway runs with `--prepare-workers` (2): processes of its own that parse each request
+and make its rule decision (`gateway.prepare_workers`), so the rule service, still up for
+clients of its own, is not called on the decide path.
 
 Each runs as a direct child process (`dual-aeb serve ...`, in its own session); this waits
 until all three answer /readyz, prints their URLs and a curl example, then supervises them
@@ -75,7 +80,7 @@ FLOOR_ENV = "DUAL_AEB_GATEWAY_HARD_BRAKE_FLOOR_S"
 MLLM_NICE = 10
 # the gateway's prepare workers (gateway.prepare_workers): one per vCPU of a small edge box,
 # so that parsing and the rule decision run beside the gateway's loop, not through the rule
-# service (docs/loadtest.md: 20 streams x 20 Hz held on 2 vCPUs, against 10-15 without)
+# service (docs/loadtest.md, "Results")
 PREPARE_WORKERS = 2
 # a session's scheduling group and its niceness (Linux with CONFIG_SCHED_AUTOGROUP); an
 # unprivileged write may be refused for 100 ms after anyone's last one

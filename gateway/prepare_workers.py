@@ -266,6 +266,8 @@ class PrepareWorkers:
             return value
         if kind == "invalid":
             return None
+        if kind == "expired":  # it reached the body as this wait was ending
+            raise TimeoutError(f"prepare worker {worker.index} reached the body too late")
         raise WorkerGone(f"prepare worker {worker.index} failed on a body: {value}")
 
     async def aclose(self) -> None:

@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 from urllib.parse import urlsplit, urlunsplit
 
-from cli.up import PREPARE_WORKERS
+from cli.up import MLLM_NICE, PREPARE_WORKERS
 
 from .profile import PROFILES
 from .schedule import ARRIVALS, KINDS
@@ -48,6 +48,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --start-stack: the MLLM service (embedded: `dual-aeb serve "
                         "mllm`, its default model on this machine; fake: gateway.fakes "
                         "answering after --fake-mllm-delay-s; none: the rule path only)")
+    target.add_argument("--mllm-nice", type=int, default=MLLM_NICE,
+                        help="with --start-stack: the MLLM services' niceness (and their "
+                        "sessions'), as `dual-aeb up --mllm-nice`")
     target.add_argument("--prepare-workers", type=int, default=PREPARE_WORKERS,
                         help="with --start-stack: the gateway's prepare workers, as `dual-aeb "
                         "up --prepare-workers` (0: the gateway calls the rule service)")
@@ -141,6 +144,8 @@ def _check(args: argparse.Namespace) -> list[int]:
             raise UsageError("--mllm-profile: needs an MLLM (--stack-mllm embedded or fake)")
         if not 1 <= args.mllm_replicas <= MAX_REPLICAS:
             raise UsageError(f"--mllm-replicas: must be in [1, {MAX_REPLICAS}]")
+        if not 0 <= args.mllm_nice <= 19:
+            raise UsageError("--mllm-nice: must be in [0, 19]")
         if not 0 <= args.prepare_workers <= 64:
             raise UsageError("--prepare-workers: must be in [0, 64]")
         if args.mllm_replicas > 1 and args.stack_mllm == "none":
@@ -149,6 +154,9 @@ def _check(args: argparse.Namespace) -> list[int]:
         raise UsageError("--mllm-profile: needs --start-stack; for services you started, run "
                          "`python -m bench.loadtest.profile` in front of each MLLM replica "
                          "yourself (docs/loadtest.md)")
+    elif args.mllm_nice != MLLM_NICE:
+        raise UsageError("--mllm-nice: needs --start-stack; for services you started, start "
+                         "the MLLM with the niceness you want (`dual-aeb up --mllm-nice`)")
     elif args.prepare_workers != PREPARE_WORKERS:
         raise UsageError("--prepare-workers: needs --start-stack; for a gateway you started, "
                          "give it `--prepare-workers` yourself")
@@ -432,7 +440,8 @@ def run(args: argparse.Namespace) -> int:
                                     fake_delay_s=args.fake_mllm_delay_s,
                                     ready_timeout_s=args.ready_timeout_s,
                                     replicas=args.mllm_replicas,
-                                    prepare_workers=args.prepare_workers)
+                                    prepare_workers=args.prepare_workers,
+                                    mllm_nice=args.mllm_nice)
             except (RuntimeError, TimeoutError) as exc:
                 print(f"{PROG}: --start-stack: {exc}", file=sys.stderr)
                 return 1
@@ -447,6 +456,7 @@ def run(args: argparse.Namespace) -> int:
                           "mllm": _joined(stack.mllms), "mllm_replicas": replicas,
                           "stack": "started by the load test on this machine",
                           "prepare_workers": args.prepare_workers,
+                          "mllm_nice": args.mllm_nice,
                           "mllm_service": args.stack_mllm}
             else:
                 urls, target = _external(args)

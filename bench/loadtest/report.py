@@ -49,11 +49,16 @@ def _label(profile: dict | None) -> str:
 
 
 def _workers(report: dict) -> str:
-    workers = report["target"].get("prepare_workers")
-    if workers is None:  # a gateway this test did not start
+    """How the load test ran the stack it started (nothing for services it did not)."""
+    target = report["target"]
+    workers = target.get("prepare_workers")
+    if workers is None:
         return ""
-    return f", gateway with {workers} prepare workers" if workers \
+    text = f", gateway with {workers} prepare workers" if workers \
         else ", gateway calling the rule service"
+    if target.get("mllm_nice") is not None and target.get("mllm_service") != "none":
+        text += f", MLLM at niceness {target['mllm_nice']}"
+    return text
 
 
 def _mllm_service(report: dict) -> str:

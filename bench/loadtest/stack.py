@@ -114,7 +114,7 @@ def plan_stack(ports: list[int], log_dir: Path, *, mllm: str, replicas: int,
 
 def start_stack(log_dir: Path, *, mllm: str, profile: str | None, fake_delay_s: float,
                 ready_timeout_s: float, replicas: int = 1,
-                prepare_workers: int = PREPARE_WORKERS) -> Stack:
+                prepare_workers: int = PREPARE_WORKERS, mllm_nice: int = MLLM_NICE) -> Stack:
     """Start the services (together, the gateway once the rule service is ready, embedded
     replicas after the first is ready: they share its model cache) and wait until each
     answers `/readyz`; stops those started if one fails (RuntimeError / TimeoutError,
@@ -147,7 +147,7 @@ def start_stack(log_dir: Path, *, mllm: str, profile: str | None, fake_delay_s: 
                 ready(["rule"])
             elif name in mllm_names and name != first_mllm and mllm == "embedded":
                 ready([first_mllm])
-            nice = MLLM_NICE if name in mllm_names else 0  # as `dual-aeb up` runs it
+            nice = mllm_nice if name in mllm_names else 0  # as `dual-aeb up` runs it
             with open(log_dir / f"{name}.log", "wb") as log:
                 stack.procs[name] = subprocess.Popen(
                     [sys.executable, "-m", *command], env=env, stdout=log,

@@ -43,6 +43,8 @@ def _dead_url() -> str:
     (["--start-stack", "--stack-mllm", "none", "--mllm-profile", "orin"], "--mllm-profile"),
     (["--mllm-replicas", "2"], "--mllm-replicas"),
     (["--prepare-workers", "0"], "--prepare-workers"),
+    (["--mllm-nice", "19"], "--mllm-nice"),
+    (["--start-stack", "--mllm-nice", "20"], "--mllm-nice"),
     (["--start-stack", "--prepare-workers", "-1"], "--prepare-workers"),
     (["--start-stack", "--mllm-replicas", "0"], "--mllm-replicas"),
     (["--start-stack", "--stack-mllm", "none", "--mllm-replicas", "2"], "--mllm-replicas"),
