@@ -112,7 +112,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rule-workers", type=_positive, default=1,
                         help="worker processes of the rule service on its one port "
                         "(`dual-aeb serve rule --workers`)")
-    parser.add_argument("--prepare-workers", type=_count, default=PREPARE_WORKERS,
+    parser.add_argument("--prepare-workers", type=workers_value, default=PREPARE_WORKERS,
                         help="the gateway's processes that parse each request and make its "
                         "rule decision (`dual-aeb serve gateway --prepare-workers`); 0: the "
                         "gateway calls the rule service for it")
@@ -129,7 +129,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "tiny model)")
     parser.add_argument("--grace-s", type=float, default=10.0,
                         help="[s] SIGTERM to SIGKILL on shutdown")
-    parser.add_argument("--mllm-nice", type=_niceness, default=MLLM_NICE,
+    parser.add_argument("--mllm-nice", type=niceness_value, default=MLLM_NICE,
                         help="niceness (0-19) added to the MLLM service's CPU priority, the "
                         "rule service and the gateway keeping this process's: on a shared "
                         "CPU the slow path must not starve the quick one")
@@ -150,7 +150,8 @@ def _positive(text: str) -> int:
     return value
 
 
-def _count(text: str) -> int:
+def workers_value(text: str) -> int:
+    """argparse type: a count of worker processes, 0 to 64."""
     value = int(text)
     if not 0 <= value <= 64:
         raise argparse.ArgumentTypeError(f"expected 0 to 64, got {value}")
@@ -164,7 +165,8 @@ def _seconds(text: str) -> float:
     return value
 
 
-def _niceness(text: str) -> int:
+def niceness_value(text: str) -> int:
+    """argparse type: a niceness, 0 to 19."""
     value = int(text)
     if not 0 <= value <= 19:
         raise argparse.ArgumentTypeError(f"expected 0 to 19, got {value}")

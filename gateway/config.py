@@ -119,8 +119,8 @@ class GatewaySettings(BaseSettings):
     prepare_workers: int = Field(
         0, ge=0, le=64, description="processes beside the event loop that parse each "
         "/v1/decide body and make its rule decision with the rule library "
-        "(gateway.prepare_workers), so that the loop parses nothing and the rule service is not "
-        "called; 0: the loop parses and the rule service decides")
+        "(gateway.prepare_workers), so that the loop parses only what they cannot take and the "
+        "rule service is not called; 0: the loop parses and the rule service decides")
     rule_client: Literal["fast", "httpx"] = Field(
         "fast", description="fast: the minimal keep-alive HTTP/1.1 client (gateway.http11, "
         "a fraction of httpx's CPU per call: bench/rule_transports.py); httpx: "

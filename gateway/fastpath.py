@@ -9,8 +9,10 @@ goes on to the FastAPI route (`services.common.fastpath`), which answers 413 / 4
 
 from __future__ import annotations
 
+import functools
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
+from typing import TYPE_CHECKING
 
 from pydantic import ValidationError
 from starlette.types import Send
@@ -19,6 +21,9 @@ from proto import DecideRequest, DecideResponse, Limits
 from services.common.asgi import Scope, header, send_body
 from services.common.fastpath import JsonFastPath
 from services.common.http import ServiceError
+
+if TYPE_CHECKING:
+    from .service import Decided
 
 __all__ = ["DecideFastPath", "id_headers"]
 
@@ -35,30 +40,31 @@ class DecideFastPath(JsonFastPath):
         service = self._holder.get("service")
         if service is None or not service.has_prepare_workers:
             return await super()._answered(scope, body, received_at, send)
-        client_request_id = (header(scope, b"x-request-id") or "")[:128] or None
-        try:  # the body goes to a prepare worker unparsed
-            decided = await service.decide_body(
-                body, client_request_id=client_request_id, received_at=received_at,
-                client=scope.get("state", {}).get("client"))
-        except (ValidationError, ServiceError):  # refused by the stream's state: the route
-            return False  # answers it (422, 403, 429)
-        if decided is None:  # it does not validate: the route names the field
-            return False
-        await self._send(send, client_request_id, *decided)
-        return True
+        return await self._decided(scope, send, functools.partial(  # the body unparsed
+            service.decide_body, body, received_at=received_at))
 
     async def answer(self, scope: Scope, request: DecideRequest, received_at: float,
                      send: Send) -> bool:
         service = self._holder.get("service")
         if service is None:
             return False
+        return await self._decided(scope, send, functools.partial(
+            service.decide_deferred, request, received_at=received_at))
+
+    async def _decided(self, scope: Scope, send: Send,
+                       decide: Callable[..., Awaitable[Decided | None]]) -> bool:
+        """Answer with `decide(client_request_id=..., client=...)`, or decline (False) when
+        it refuses the request: a body that does not validate (None) or that the stream's
+        state refuses (ValidationError, ServiceError), which the route answers (422 naming
+        the field, 403, 429)."""
         client_request_id = (header(scope, b"x-request-id") or "")[:128] or None
         try:
-            decided = await service.decide_deferred(
-                request, client_request_id=client_request_id, received_at=received_at,
-                client=scope.get("state", {}).get("client"))
-        except (ValidationError, ServiceError):  # refused by the stream's state: the route
-            return False  # answers it (422, 403, 429)
+            decided = await decide(client_request_id=client_request_id,
+                                   client=scope.get("state", {}).get("client"))
+        except (ValidationError, ServiceError):
+            return False
+        if decided is None:
+            return False
         await self._send(send, client_request_id, *decided)
         return True
 

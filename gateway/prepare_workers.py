@@ -18,18 +18,20 @@ a session of its own: Linux shares CPU time between sessions first (autogroups),
 worker that sleeps between bodies, inside the gateway's session, would get that session's
 share only on the CPU where the session has been busy, against an MLLM computing steadily
 in its own.
+
 The loop sends each body with its length and the time (`time.monotonic`, the same clock in
 every process) after which nobody waits for it; the worker answers each in order with a
 length-prefixed pickle: ("ok", Prepared), ("invalid", None), ("error", text) or, for a body
 it reached too late and skipped, ("expired", None), with its time on the body. A body goes
 to the worker that would answer first by the bodies it holds and its mean time per body,
-and to none when every worker already holds `max_held` bodies or none would answer in time
-(`WorkersBusy`: the caller prepares it itself). So no long queue builds up behind a worker
-the CPU does not run (the event loop shares the work instead), and no worker's time goes to
-an answer nobody waits for; an answer that arrives after its request gave up is dropped. A
-worker that exits fails its outstanding requests with `WorkerGone` (the caller decides them
-itself) and is started again after `RESTART_DELAY_S`. A worker whose parent goes away reads
-end-of-file and exits.
+and to none when every worker already holds `max_held` bodies, or when none is idle and
+none would answer in time (`WorkersBusy`: the caller prepares it itself). So no long queue
+builds up behind a worker the CPU does not run (the event loop shares the work instead),
+and no worker's time goes to an answer nobody waits for; an answer that arrives after its
+request gave up is dropped. A worker that exits fails its outstanding requests with
+`WorkerGone` (the caller decides them itself) and is started again after `RESTART_DELAY_S`
+(a worker that hangs is not: its bodies time out and fall to the loop). A worker reads
+end-of-file and exits when the gateway closes its end or goes away.
 """
 
 from __future__ import annotations
@@ -73,7 +75,8 @@ class WorkerGone(Exception):
 
 
 class WorkersBusy(Exception):
-    """Every worker holds `max_held` bodies, or more than it can answer in the time given."""
+    """Every worker holds `max_held` bodies, or none is idle and none would answer in the
+    time given."""
 
 
 class _Worker:
@@ -86,7 +89,7 @@ class _Worker:
         self._writer: asyncio.StreamWriter | None = None
         self.reader: asyncio.Task[None] | None = None
         self._pending: deque[asyncio.Future[Any]] = deque()
-        self.ready = False  # answered a body since it was started
+        self.ready = False  # answered a body well since it was started (its warm-up body)
         self.starts = 0
         self.cost_s = 0.0  # [s] running mean of its time per body (wall clock, its own)
 
@@ -103,6 +106,7 @@ class _Worker:
         return None if self._proc is None else self._proc.pid
 
     async def start(self) -> None:
+        self._reap(wait_s=0.0, kill=True)  # a process left without its socket is of no use
         parent, child = socket.socketpair()
         try:
             path = os.pathsep.join(p for p in (_ROOT, os.environ.get("PYTHONPATH")) if p)
@@ -116,7 +120,12 @@ class _Worker:
         finally:
             child.close()
         self.starts += 1
-        reader, self._writer = await asyncio.open_connection(sock=parent)
+        try:
+            reader, self._writer = await asyncio.open_connection(sock=parent)
+        except BaseException:  # (cancelled: the gateway is stopping)
+            parent.close()
+            self._reap(wait_s=0.0, kill=True)
+            raise
         self.reader = asyncio.create_task(self._read(reader))
 
     def submit(self, body: bytes, *, timeout_s: float,
@@ -137,10 +146,10 @@ class _Worker:
                 size, = _HEAD.unpack(await reader.readexactly(_HEAD.size))
                 kind, value, busy_s = pickle.loads(await reader.readexactly(size))
                 future = self._pending.popleft()
-                if kind != "expired":
+                if kind in ("ok", "invalid"):  # (a body it skipped or failed on says nothing)
                     self.cost_s = busy_s if not self.ready \
                         else self.cost_s + COST_SMOOTHING * (busy_s - self.cost_s)
-                    self.ready = True
+                    self.ready = self.ready or kind == "ok"
                 if not future.done():
                     future.set_result((kind, value))
         except (asyncio.IncompleteReadError, ConnectionError, OSError):
@@ -156,9 +165,11 @@ class _Worker:
             future = self._pending.popleft()
             if not future.done():
                 future.set_exception(WorkerGone(f"prepare worker {self.index} exited"))
-        self._reap(wait_s=0.0)
+        self._reap(wait_s=0.0, kill=False)  # (one that closed its end exits by itself)
 
-    def _reap(self, wait_s: float) -> None:
+    def _reap(self, *, wait_s: float, kill: bool) -> None:
+        """Collect the process's exit, waiting up to `wait_s`; still running then, kill it
+        if `kill`."""
         proc = self._proc
         if proc is None:
             return
@@ -166,7 +177,7 @@ class _Worker:
             proc.wait(timeout=wait_s) if wait_s else proc.poll()
         except subprocess.TimeoutExpired:
             pass
-        if proc.returncode is None:
+        if proc.returncode is None and kill:
             proc.kill()
             proc.wait()
 
@@ -179,7 +190,7 @@ class _Worker:
             self._writer.close()  # the worker reads end-of-file and exits
         if self.reader is not None:
             await asyncio.gather(self.reader, return_exceptions=True)
-        await asyncio.to_thread(self._reap, 2.0)
+        await asyncio.to_thread(self._reap, wait_s=2.0, kill=True)
 
 
 class PrepareWorkers:
@@ -199,9 +210,15 @@ class PrepareWorkers:
     def __len__(self) -> int:
         return len(self._workers)
 
+    def cost_s(self) -> float:
+        """[s] the running workers' mean time per body (0 with none): about what preparing
+        a body costs here."""
+        costs = [w.cost_s for w in self._workers if w.running and w.ready]
+        return sum(costs) / len(costs) if costs else 0.0
+
     @property
     def running(self) -> int:
-        """Workers that are up and have answered since they started."""
+        """Workers that are up and have answered a body well since they started."""
         return sum(w.running and w.ready for w in self._workers)
 
     @property
@@ -236,7 +253,7 @@ class PrepareWorkers:
         while not self._closing:
             if worker.running:
                 assert worker.reader is not None
-                await asyncio.gather(worker.reader, return_exceptions=True)
+                await asyncio.wait({worker.reader})  # (cancelled: the reader goes on)
                 if self._closing:
                     return
                 logger.warning("prepare worker %d (pid %s) exited; starting it again in %.1f s",
@@ -249,15 +266,17 @@ class PrepareWorkers:
         """The body's `Prepared`, or None when it does not validate, from the worker that
         would answer first (by the bodies it holds and its mean time per body). Raises
         `WorkerGone` (no worker running, or it exited or failed), `WorkersBusy` (each holds
-        `max_held` bodies, or none would answer within `timeout_s`: nothing sent) and
-        TimeoutError (none did)."""
+        `max_held` bodies, or none is idle and none would answer within `timeout_s`: nothing
+        sent) and TimeoutError (none did)."""
         live = [w for w in self._workers if w.running and w.ready]
         if not live:
             raise WorkerGone("no prepare worker is running")
-        worker = min(live, key=_Worker.expected_s)
-        if worker.outstanding >= self._max_held:
+        room = [w for w in live if w.outstanding < self._max_held]
+        if not room:
             raise WorkersBusy(f"every prepare worker holds {self._max_held} bodies")
-        if worker.expected_s() > timeout_s:
+        worker = min(room, key=_Worker.expected_s)
+        # an idle worker always takes the body: its mean could otherwise stay high for good
+        if worker.outstanding and worker.expected_s() > timeout_s:
             raise WorkersBusy(f"the quickest prepare worker would answer in "
                               f"{worker.expected_s() * 1e3:.1f} ms")
         async with asyncio.timeout(timeout_s):  # (a late answer is dropped on arrival)

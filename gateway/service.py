@@ -62,7 +62,7 @@ from proto import (
     Scene,
     Source,
 )
-from services.common.http import ServiceError, validate_body
+from services.common.http import ServiceError
 
 from .arbitration import SEVERITY, Final, Verdict, arbitrate_with, is_fresh, mllm_due
 from .breaker import CircuitBreaker
@@ -71,7 +71,7 @@ from .config import GatewaySettings
 from .decision_log import DecisionLog
 from .latency import LatencyEstimate, expected_in
 from .metrics import GatewayMetrics
-from .prepare import RequestHead, budget_hint, input_digest
+from .prepare import RequestHead, budget_hint, input_digest, prepare
 from .prepare_workers import PrepareWorkers, WorkerGone, WorkersBusy
 from .replicas import Replica, ReplicaSet, replica_name
 from .streams import CachedVerdict, StreamState, StreamTable
@@ -132,8 +132,9 @@ def _cached(verdict: CachedVerdict, timestamp: float) -> Verdict:
 class DecideService:
     """The gateway's core; owns the streams, breakers, MLLM replicas and background calls.
 
-    `prepare_workers`: with them, bodies go to `decide_body` and the rule service is not called
-    (`decide_deferred`'s rule decision is then this loop's rule library's).
+    `prepare_workers`: with them, bodies go to `decide_body` and the rule service is not
+    called (`decide_deferred`'s rule decision is then this loop's rule library's, without a
+    fallback reason).
 
     `mllm`: one MLLM client, a sequence of them (one per replica, named `mllm-0`, `mllm-1`,
     ... in that order), or None (or empty) for the rule path only."""
@@ -260,7 +261,9 @@ class DecideService:
         hash_input()  # (if the rule call did not)
         return await self._decide(request, rule, rule_ms, rule_fallback,
                                   digest if digest is None or isinstance(digest, str)
-                                  else digest.result(), t0, client_request_id, client)
+                                  else digest.result(), t0, client_request_id, client,
+                                  in_process=rule_fallback is not None
+                                  or self._workers is not None)
 
     async def decide_body(self, body: bytes, *, client_request_id: str | None = None,
                           received_at: float | None = None,
@@ -271,22 +274,23 @@ class DecideService:
         as `check_request` raises.
 
         A worker parses the body and makes the rule decision, waited for at most until the
-        deadline less `local_rule_reserve_ms` (under the budget the body names, read before
-        it is parsed: `gateway.prepare.budget_hint`). When every worker is busy (`busy`) this
-        loop does it itself, a share of the work, the same library on the same settings, with
-        no fallback reason; when no worker is running, one fails or none answers in time, it
-        does so as a fallback (`rule_service_unavailable`)."""
-        assert self._workers is not None, "decide_body needs prepare workers"
+        deadline less `local_rule_reserve_ms` and less what preparing a body costs here (the
+        workers' mean), under the budget the body names, read before it is parsed
+        (`gateway.prepare.budget_hint`). When every worker is busy (`busy`) this loop does it
+        itself, a share of the work, the same library on the same settings, with no fallback
+        reason; when no worker is running, one fails or none answers in time, it does so as
+        a fallback (`rule_service_unavailable`)."""
+        workers = self._workers
+        assert workers is not None, "decide_body needs prepare workers"
         t0 = self._clock() if received_at is None else received_at
         s = self.settings
         t = self._clock()
         timeout = ((t0 - t) * 1e3 + budget_hint(body, s.budget_ms) - s.margin_ms
-                   - s.local_rule_reserve_ms) / 1e3
-        if timeout <= 0:
-            outcome = "no_time"
-        else:
+                   - s.local_rule_reserve_ms) / 1e3 - workers.cost_s()
+        outcome = "no_time"
+        if timeout > 0:
             try:
-                prepared = await self._workers.prepare(body, timeout_s=timeout)
+                prepared = await workers.prepare(body, timeout_s=timeout)
             except WorkerGone:
                 outcome = "error"
             except WorkersBusy:
@@ -300,18 +304,16 @@ class DecideService:
                 self.check_request(prepared, client)
                 return await self._decide(prepared, prepared.rule, (self._clock() - t) * 1e3,
                                           None, prepared.digest, t0, client_request_id, client)
-        self.metrics.rule_call(outcome).inc()
-        try:
-            request = validate_body(body, DecideRequest, s.limits)
-        except ValidationError:
+        prepared = prepare(body, limits=s.limits, assess=self._local.assess_now,
+                           digest=self._log is not None)
+        if prepared is None:
             return None
-        self.check_request(request, client)
-        rule = self._local.assess_now(request.scene)
-        digest = None if self._log is None \
-            else input_digest(request.scene.model_dump_json().encode(), request.frame)
+        self.metrics.rule_call(outcome).inc()
+        self.check_request(prepared, client)
         fallback = None if outcome == "busy" else FallbackReason.RULE_SERVICE_UNAVAILABLE
-        return await self._decide(request, rule, (self._clock() - t) * 1e3, fallback, digest,
-                                  t0, client_request_id, client, in_process=True)
+        return await self._decide(prepared, prepared.rule, (self._clock() - t) * 1e3, fallback,
+                                  prepared.digest, t0, client_request_id, client,
+                                  in_process=True)
 
     def _deadline(self, request: RequestHead, t0: float) -> float:
         return t0 + (self._budget_ms(request) - self.settings.margin_ms) / 1e3
@@ -322,12 +324,9 @@ class DecideService:
     async def _decide(self, request: RequestHead, rule: RuleDecision, rule_ms: float,
                       rule_fallback: FallbackReason | None, digest: str | None, t0: float,
                       client_request_id: str | None, client: str | None, *,
-                      in_process: bool | None = None) -> Decided:
+                      in_process: bool = False) -> Decided:
         """Everything after the rule decision: stream state, MLLM path, arbitration, log.
-        `in_process`: the rule decision was made in this loop (default: when it is a
-        fallback)."""
-        if in_process is None:
-            in_process = rule_fallback is not None
+        `in_process`: the rule decision was made in this loop."""
         decision_id = uuid.uuid4().hex
         budget_ms = self._budget_ms(request)
         deadline = self._deadline(request, t0)
@@ -372,9 +371,11 @@ class DecideService:
         s = self.settings
         t = self._clock()
         timeout = min(s.rule_timeout_ms, (deadline - t) * 1e3 - s.local_rule_reserve_ms) / 1e3
-        if self._workers is not None:
-            outcome = "in_loop"  # (a body the workers did not take: see decide_body)
-        elif timeout <= 0:
+        if self._workers is not None:  # the route's body (see decide_body): this loop's
+            self.metrics.rule_call("in_loop").inc()
+            decision = self._local.assess_now(scene)
+            return decision, (self._clock() - t) * 1e3, None
+        if timeout <= 0:
             outcome = "no_time"
         elif not self.rule_breaker.allow():
             outcome = "breaker_open"
@@ -671,7 +672,7 @@ class DecideService:
     async def warm_up(self, scene: Scene, *, rule_calls: int = 3) -> None:
         """Run the in-process rule once and open pooled connections to the rule service (and
         the MLLM's, if its client can), so that the first requests and the first measured
-        MLLM call do not pay for cold paths (failures here count for nothing). With rule
+        MLLM call do not pay for cold paths (failures here count for nothing). With prepare
         workers, start them instead of calling the rule service."""
         self._local.assess_now(scene)
         await asyncio.gather(*(replica.client.warm_up() for replica in self.replicas))

@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 from urllib.parse import urlsplit, urlunsplit
 
-from cli.up import MLLM_NICE, PREPARE_WORKERS
+from cli.up import MLLM_NICE, PREPARE_WORKERS, niceness_value, workers_value
 
 from .profile import PROFILES
 from .schedule import ARRIVALS, KINDS
@@ -48,10 +48,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --start-stack: the MLLM service (embedded: `dual-aeb serve "
                         "mllm`, its default model on this machine; fake: gateway.fakes "
                         "answering after --fake-mllm-delay-s; none: the rule path only)")
-    target.add_argument("--mllm-nice", type=int, default=MLLM_NICE,
+    target.add_argument("--mllm-nice", type=niceness_value, default=MLLM_NICE,
                         help="with --start-stack: the MLLM services' niceness (and their "
                         "sessions'), as `dual-aeb up --mllm-nice`")
-    target.add_argument("--prepare-workers", type=int, default=PREPARE_WORKERS,
+    target.add_argument("--prepare-workers", type=workers_value, default=PREPARE_WORKERS,
                         help="with --start-stack: the gateway's prepare workers, as `dual-aeb "
                         "up --prepare-workers` (0: the gateway calls the rule service)")
     target.add_argument("--mllm-replicas", type=int, default=1,
@@ -144,10 +144,6 @@ def _check(args: argparse.Namespace) -> list[int]:
             raise UsageError("--mllm-profile: needs an MLLM (--stack-mllm embedded or fake)")
         if not 1 <= args.mllm_replicas <= MAX_REPLICAS:
             raise UsageError(f"--mllm-replicas: must be in [1, {MAX_REPLICAS}]")
-        if not 0 <= args.mllm_nice <= 19:
-            raise UsageError("--mllm-nice: must be in [0, 19]")
-        if not 0 <= args.prepare_workers <= 64:
-            raise UsageError("--prepare-workers: must be in [0, 64]")
         if args.mllm_replicas > 1 and args.stack_mllm == "none":
             raise UsageError("--mllm-replicas: needs an MLLM (--stack-mllm embedded or fake)")
     elif args.mllm_profile:

@@ -21,7 +21,7 @@ _LISTEN = "0A"  # TCP state LISTEN in /proc/net/tcp
 class ProcSample(NamedTuple):
     """One process, with the processes it started, at one instant."""
 
-    cpu_s: float  # user + system, all threads, of it and its live descendants
+    cpu_s: float  # user + system, all threads, of it and its descendants (exited ones too)
     rss_bytes: int  # of it and its live descendants
 
 
@@ -29,25 +29,28 @@ def sample(pid: int, *, children: bool = True) -> ProcSample | None:
     """User + system CPU seconds of `pid` (all its threads) and its RSS, each with those of
     its live descendants unless `children` is false (the gateway's prepare workers, a
     server's worker processes); None if `pid` is gone."""
-    own = _own(pid)
+    own = _own(pid, reaped=children)
     if own is None:
         return None
     cpu, rss = own
     for child in _descendants(pid) if children else ():
-        got = _own(child)
+        got = _own(child, reaped=True)
         if got is not None:
             cpu, rss = cpu + got[0], rss + got[1]
     return ProcSample(cpu, rss)
 
 
-def _own(pid: int) -> tuple[float, int] | None:
+def _own(pid: int, *, reaped: bool) -> tuple[float, int] | None:
+    """(CPU s, RSS bytes) of `pid`; with `reaped`, its exited and collected children's CPU
+    too (so that a worker that exits keeps counting)."""
     try:
         stat = (PROC / str(pid) / "stat").read_text()
     except OSError:
         return None
     fields = stat.rsplit(")", 1)[1].split()
     ticks = os.sysconf("SC_CLK_TCK")
-    cpu = (int(fields[11]) + int(fields[12])) / ticks  # utime, stime
+    used = [11, 12, 13, 14] if reaped else [11, 12]  # utime, stime (cutime, cstime)
+    cpu = sum(int(fields[i]) for i in used) / ticks
     return cpu, int(fields[21]) * os.sysconf("SC_PAGE_SIZE")
 
 

@@ -304,9 +304,12 @@ def render_markdown(report: dict) -> str:
                          f"{_counter(svc, 'gateway', MLLM_CALLS_COUNTER)} | "
                          f"{_counter(svc, 'gateway', OVER_BUDGET_COUNTER)} |")
     lines += ["", "## Gateway rule-service calls", "",
-              "Why answers carry `rule_service_unavailable`: calls that timed out or failed, "
-              "calls the open breaker held back, and calls the budget left no time for "
-              "(each of those answered by the in-process rule).", "",
+              "Where the rule decisions came from: through the rule service, the calls that "
+              "timed out or failed, that the open breaker held back and that the budget left "
+              "no time for (each answered by the in-process rule, `rule_service_unavailable`); "
+              "with prepare workers, `ok` from a worker, `busy` (every worker full: the "
+              "gateway's loop prepared it, no fallback reason), and `timeout`, `error` and "
+              "`no_time` (the loop's fallback, `rule_service_unavailable`).", "",
               "| streams | rule-service calls by outcome |", "|---|---|"]
     for run in report["runs"]:
         lines.append(f"| {run['streams']} | "

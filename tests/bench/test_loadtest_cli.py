@@ -44,8 +44,6 @@ def _dead_url() -> str:
     (["--mllm-replicas", "2"], "--mllm-replicas"),
     (["--prepare-workers", "0"], "--prepare-workers"),
     (["--mllm-nice", "19"], "--mllm-nice"),
-    (["--start-stack", "--mllm-nice", "20"], "--mllm-nice"),
-    (["--start-stack", "--prepare-workers", "-1"], "--prepare-workers"),
     (["--start-stack", "--mllm-replicas", "0"], "--mllm-replicas"),
     (["--start-stack", "--stack-mllm", "none", "--mllm-replicas", "2"], "--mllm-replicas"),
     (["--mllm-url", "http://127.0.0.1:1", "--mllm-url", "ftp://host:2"], "--mllm-url"),
@@ -75,10 +73,16 @@ def test_an_out_dir_that_cannot_be_written_is_named(tmp_path: Path,
     assert len(err.splitlines()) == 1 and err.startswith("dual-aeb loadtest: --out: "), err
 
 
-def test_an_unknown_choice_is_refused_by_argparse(capsys: pytest.CaptureFixture[str]) -> None:
+@pytest.mark.parametrize(("extra", "flag"), [
+    (["--arrivals", "burst"], "--arrivals"),
+    (["--start-stack", "--prepare-workers", "-1"], "--prepare-workers"),
+    (["--start-stack", "--mllm-nice", "20"], "--mllm-nice"),
+])
+def test_an_unknown_choice_is_refused_by_argparse(extra: list[str], flag: str,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as exit_:
-        main(["loadtest", "--out", "x", "--arrivals", "burst"])
-    assert exit_.value.code == 2 and "--arrivals" in capsys.readouterr().err
+        main(["loadtest", "--out", "x", *extra])
+    assert exit_.value.code == 2 and f"argument {flag}" in capsys.readouterr().err
 
 
 def test_a_short_live_run_accounts_for_every_request(tmp_path: Path) -> None:

@@ -30,9 +30,20 @@ LIMITS = Limits()
 
 
 def body(stream: str, t: float, *, ahead_m: float | None = None, frame: str | None = FRAME,
-         budget_ms: float | None = 50.0) -> bytes:
+         budget_ms: float | None = 2000.0) -> bytes:
+    """A decide body; its budget generous, so that a loaded machine's worker answers in it."""
     return json.dumps(decide_body(stream, t, ahead_m=ahead_m, frame=frame,
                                   budget_ms=budget_ms)).encode()
+
+
+def crowded_body(stream: str, t: float, agents: int = 256) -> bytes:
+    """A body of `agents` cars around the ego: tens of milliseconds to prepare."""
+    raw = decide_body(stream, t, budget_ms=2000.0)
+    raw["scene"]["agents"] = [
+        {"id": f"car-{i}", "category": "vehicle", "x": 5.0 + (i % 32) * 3.0,
+         "y": -12.0 + (i // 32) * 3.0, "heading": 0.0, "speed": 5.0, "length": 4.5,
+         "width": 1.8} for i in range(agents)]
+    return json.dumps(raw).encode()
 
 
 def comparable(prepared: Prepared | None) -> Any:
@@ -68,7 +79,7 @@ def test_prepare_is_the_request_its_digest_and_its_rule_decision() -> None:
     prepared = prepare(raw, limits=LIMITS, assess=assess, digest=True)
     assert prepared is not None
     assert (prepared.stream_id, prepared.timestamp, prepared.frame, prepared.budget_ms) == (
-        "car", 1.5, FRAME, 50.0)
+        "car", 1.5, FRAME, 2000.0)
     want = assess(request.scene)
     assert want.action is not Action.NORMAL  # the car ahead matters
     assert prepared.rule.model_copy(update={"compute_ms": 0.0}) == \
@@ -112,18 +123,22 @@ def test_workers_prepare_as_the_loop_does_in_processes_of_their_own() -> None:
         assert await workers.prepare(b"{}", timeout_s=30.0) is None
         await workers.aclose()
         assert not any(alive(pid) for pid in pids)
+        # they left on end-of-file, not killed
+        assert [w._proc.returncode for w in workers._workers] == [0, 0]  # type: ignore[union-attr]
     run(main)
 
 
-def test_a_body_no_worker_could_answer_in_time_is_not_sent() -> None:
+def test_a_body_no_busy_worker_could_answer_in_time_is_not_sent() -> None:
     async def main() -> None:
         workers = PrepareWorkers(1, limits=LIMITS, digest=False)
         await workers.start(body("warm-up", 0.0))
         (worker,) = workers._workers
         assert worker.cost_s > 0  # measured on the warm-up body
-        with pytest.raises(WorkersBusy):
-            await workers.prepare(body("car", 1.0), timeout_s=worker.cost_s / 2)
-        assert worker.outstanding == 0
+        held = worker.submit(body("held", 1.0), timeout_s=30.0)
+        with pytest.raises(WorkersBusy):  # behind the held one, past the time given
+            await workers.prepare(body("car", 1.0), timeout_s=worker.cost_s)
+        assert worker.outstanding == 1
+        await held
         await workers.aclose()
     run(main)
 
@@ -134,11 +149,29 @@ def test_an_answer_that_comes_too_late_is_dropped_and_the_next_gets_its_own() ->
         await workers.start(body("warm-up", 0.0))
         (worker,) = workers._workers
         worker.cost_s = 0.0  # an estimate that proves wrong: the body is sent
-        with pytest.raises(TimeoutError):
-            await workers.prepare(body("first", 1.0), timeout_s=1e-6)
+        with pytest.raises(TimeoutError):  # (answered after the wait, or skipped)
+            await workers.prepare(crowded_body("first", 1.0), timeout_s=0.002)
         second = await workers.prepare(body("second", 2.0), timeout_s=30.0)
         assert second is not None and second.stream_id == "second"
         assert worker.outstanding == 0
+        await workers.aclose()
+    run(main)
+
+
+def test_a_body_goes_to_a_worker_with_room_and_an_idle_one_always_takes_it() -> None:
+    async def main() -> None:
+        workers = PrepareWorkers(2, limits=LIMITS, digest=False, max_held=2)
+        await workers.start(body("warm-up", 0.0))
+        quick, slow = workers._workers
+        quick.cost_s, slow.cost_s = 0.0005, 10.0  # the slow one's mean far past any wait
+        held = [quick.submit(body(f"held-{i}", 1.0), timeout_s=30.0) for i in range(2)]
+        third = asyncio.ensure_future(workers.prepare(body("third", 1.0), timeout_s=0.5))
+        await asyncio.sleep(0)
+        assert slow.outstanding == 1  # the quick one is full: the idle one takes it
+        got = await third
+        assert got is not None and got.stream_id == "third"
+        assert slow.cost_s < 10.0  # its mean comes down with the answer
+        await asyncio.gather(*held)
         await workers.aclose()
     run(main)
 
