@@ -4,11 +4,12 @@ and the gateway deciding with them: as the loop would, never through the rule se
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import signal
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +61,17 @@ def alive(pid: int | None) -> bool:
     except ProcessLookupError:
         return False
     return True
+
+
+@contextlib.asynccontextmanager
+async def started(count: int, **options: Any) -> AsyncIterator[PrepareWorkers]:
+    """`count` workers (`digest` off unless given), started on a warm-up body, closed after."""
+    workers = PrepareWorkers(count, limits=LIMITS, **{"digest": False, **options})
+    await workers.start(body("warm-up", 0.0))
+    try:
+        yield workers
+    finally:
+        await workers.aclose()
 
 
 def run(main: Callable[[], Awaitable[None]]) -> None:
@@ -130,79 +142,69 @@ def test_workers_prepare_as_the_loop_does_in_processes_of_their_own() -> None:
 
 def test_a_body_no_busy_worker_could_answer_in_time_is_not_sent() -> None:
     async def main() -> None:
-        workers = PrepareWorkers(1, limits=LIMITS, digest=False)
-        await workers.start(body("warm-up", 0.0))
-        (worker,) = workers._workers
-        assert worker.cost_s > 0  # measured on the warm-up body
-        held = worker.submit(body("held", 1.0), timeout_s=30.0)
-        with pytest.raises(WorkersBusy):  # behind the held one, past the time given
-            await workers.prepare(body("car", 1.0), timeout_s=worker.cost_s)
-        assert worker.outstanding == 1
-        await held
-        await workers.aclose()
+        async with started(1) as workers:
+            (worker,) = workers._workers
+            assert worker.cost_s > 0  # measured on the warm-up body
+            held = worker.submit(body("held", 1.0), timeout_s=30.0)
+            with pytest.raises(WorkersBusy):  # behind the held one, past the time given
+                await workers.prepare(body("car", 1.0), timeout_s=worker.cost_s)
+            assert worker.outstanding == 1
+            await held
     run(main)
 
 
 def test_an_answer_that_comes_too_late_is_dropped_and_the_next_gets_its_own() -> None:
     async def main() -> None:
-        workers = PrepareWorkers(1, limits=LIMITS, digest=False, max_held=2)
-        await workers.start(body("warm-up", 0.0))
-        (worker,) = workers._workers
-        worker.cost_s = 0.0  # an estimate that proves wrong: the body is sent
-        with pytest.raises(TimeoutError):  # (answered after the wait, or skipped)
-            await workers.prepare(crowded_body("first", 1.0), timeout_s=0.002)
-        second = await workers.prepare(body("second", 2.0), timeout_s=30.0)
-        assert second is not None and second.stream_id == "second"
-        assert worker.outstanding == 0
-        await workers.aclose()
+        async with started(1, max_held=2) as workers:
+            (worker,) = workers._workers
+            worker.cost_s = 0.0  # an estimate that proves wrong: the body is sent
+            with pytest.raises(TimeoutError):  # (answered after the wait, or skipped)
+                await workers.prepare(crowded_body("first", 1.0), timeout_s=0.002)
+            second = await workers.prepare(body("second", 2.0), timeout_s=30.0)
+            assert second is not None and second.stream_id == "second"
+            assert worker.outstanding == 0
     run(main)
 
 
 def test_a_body_goes_to_a_worker_with_room_and_an_idle_one_always_takes_it() -> None:
     async def main() -> None:
-        workers = PrepareWorkers(2, limits=LIMITS, digest=False, max_held=2)
-        await workers.start(body("warm-up", 0.0))
-        quick, slow = workers._workers
-        quick.cost_s, slow.cost_s = 0.0005, 10.0  # the slow one's mean far past any wait
-        held = [quick.submit(body(f"held-{i}", 1.0), timeout_s=30.0) for i in range(2)]
-        third = asyncio.ensure_future(workers.prepare(body("third", 1.0), timeout_s=0.5))
-        await asyncio.sleep(0)
-        assert slow.outstanding == 1  # the quick one is full: the idle one takes it
-        got = await third
-        assert got is not None and got.stream_id == "third"
-        assert slow.cost_s < 10.0  # its mean comes down with the answer
-        await asyncio.gather(*held)
-        await workers.aclose()
+        async with started(2, max_held=2) as workers:
+            quick, slow = workers._workers
+            quick.cost_s, slow.cost_s = 0.0005, 10.0  # the slow one's mean far past any wait
+            held = [quick.submit(body(f"held-{i}", 1.0), timeout_s=30.0) for i in range(2)]
+            third = asyncio.ensure_future(workers.prepare(body("third", 1.0), timeout_s=0.5))
+            await asyncio.sleep(0)
+            assert slow.outstanding == 1  # the quick one is full: the idle one takes it
+            got = await third
+            assert got is not None and got.stream_id == "third"
+            assert slow.cost_s < 10.0  # its mean comes down with the answer
+            await asyncio.gather(*held)
     run(main)
 
 
 def test_a_worker_skips_a_body_nobody_waits_for_any_more() -> None:
     async def main() -> None:
-        workers = PrepareWorkers(1, limits=LIMITS, digest=False)
-        await workers.start(body("warm-up", 0.0))
-        (worker,) = workers._workers
-        cost = worker.cost_s
-        assert await worker.submit(body("car", 1.0), timeout_s=-1.0) == ("expired", None)
-        assert worker.cost_s == cost  # a skipped body says nothing of its time per body
-        kind, prepared = await worker.submit(body("car", 1.0), timeout_s=30.0)
-        assert kind == "ok" and prepared.stream_id == "car"
-        await workers.aclose()
+        async with started(1) as workers:
+            (worker,) = workers._workers
+            cost = worker.cost_s
+            assert await worker.submit(body("car", 1.0), timeout_s=-1.0) == ("expired", None)
+            assert worker.cost_s == cost  # a skipped body says nothing of its time per body
+            kind, prepared = await worker.submit(body("car", 1.0), timeout_s=30.0)
+            assert kind == "ok" and prepared.stream_id == "car"
     run(main)
 
 
 def test_a_worker_that_dies_fails_its_request_and_is_started_again() -> None:
     async def main() -> None:
-        workers = PrepareWorkers(1, limits=LIMITS, digest=False)
-        await workers.start(body("warm-up", 0.0))
-        pid = workers.pids[0]
-        os.kill(pid, signal.SIGKILL)  # type: ignore[arg-type]
-        with pytest.raises(WorkerGone):
-            await workers.prepare(body("car", 1.0), timeout_s=30.0)
-        await until(lambda: workers.running == 1)
-        assert workers.pids[0] != pid and not alive(pid)
-        again = await workers.prepare(body("car", 1.0), timeout_s=30.0)
-        assert again is not None and again.stream_id == "car"
-        await workers.aclose()
+        async with started(1) as workers:
+            pid = workers.pids[0]
+            os.kill(pid, signal.SIGKILL)  # type: ignore[arg-type]
+            with pytest.raises(WorkerGone):
+                await workers.prepare(body("car", 1.0), timeout_s=30.0)
+            await until(lambda: workers.running == 1)
+            assert workers.pids[0] != pid and not alive(pid)
+            again = await workers.prepare(body("car", 1.0), timeout_s=30.0)
+            assert again is not None and again.stream_id == "car"
     run(main)
 
 
