@@ -8,7 +8,9 @@ One request, against its deadline `received_at + budget_ms - margin_ms`:
 
 1. The rule decision from the rule service, with a timeout of at most `rule_timeout_ms` and
    never past the deadline less `local_rule_reserve_ms`; if the service fails, is late or its
-   breaker is open, the rule library decides in-process (`rule_service_unavailable`).
+   breaker is open, the rule library decides in-process (`rule_service_unavailable`). With
+   prepare workers (`decide_body`), a worker parses the body and decides instead, and the
+   rule service is not called.
 2. The stream's state takes the frame. The MLLM is wanted when the rule decision is not
    normal or the stream's latest answer was an emergency brake, or when `mllm_interval_s`
    (stream clock) has passed since the stream's last call, and only once the stream has a
