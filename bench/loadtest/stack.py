@@ -22,7 +22,7 @@ from pathlib import Path
 from cli.up import MLLM_NICE, PREPARE_WORKERS, child_setup, untrained_floor_flags
 from gateway.replicas import replica_name
 
-__all__ = ["MAX_REPLICAS", "MLLM_KINDS", "Stack", "mllm_service_names", "plan_stack",
+__all__ = ["MAX_REPLICAS", "MLLM_KINDS", "Stack", "mllm_service_names", "niceness", "plan_stack",
            "profile_service_names", "start_stack"]
 
 MLLM_KINDS = ("embedded", "fake", "none")
@@ -65,6 +65,14 @@ class Stack:
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
+
+
+def niceness(name: str, replicas: int, mllm_nice: int) -> int:
+    """The niceness a stack's service runs at: the MLLM replicas at `mllm_nice`, as `dual-aeb
+    up` runs them, and so their profile proxies, which stand for the MLLM's device and link
+    (the slow path too); the rest at 0."""
+    slow = set(mllm_service_names(replicas)) | set(profile_service_names(replicas))
+    return mllm_nice if name in slow else 0
 
 
 def plan_stack(ports: list[int], log_dir: Path, *, mllm: str, replicas: int,
@@ -147,7 +155,7 @@ def start_stack(log_dir: Path, *, mllm: str, profile: str | None, fake_delay_s: 
                 ready(["rule"])
             elif name in mllm_names and name != first_mllm and mllm == "embedded":
                 ready([first_mllm])
-            nice = mllm_nice if name in mllm_names else 0  # as `dual-aeb up` runs it
+            nice = niceness(name, replicas, mllm_nice)
             with open(log_dir / f"{name}.log", "wb") as log:
                 stack.procs[name] = subprocess.Popen(
                     [sys.executable, "-m", *command], env=env, stdout=log,

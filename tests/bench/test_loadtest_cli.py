@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from bench.loadtest import cli as loadtest_cli
-from bench.loadtest.stack import plan_stack, start_stack
+from bench.loadtest.stack import niceness, plan_stack, start_stack
 from cli.main import main
 
 REPO = Path(__file__).resolve().parents[2]
@@ -171,6 +171,12 @@ def test_the_stack_gives_each_replica_its_own_proxy(tmp_path: Path) -> None:
                             fake_delay_s=0.1, prepare_workers=0)
     gateway = plan[-1][2]
     assert gateway[gateway.index("--prepare-workers") + 1] == "0"
+
+
+def test_the_slow_path_runs_niced_and_the_quick_path_not() -> None:
+    assert [niceness(name, 2, 10) for name in ("mllm-0", "mllm-1", "profile-0", "profile-1",
+                                                 "rule", "gateway")] == [10, 10, 10, 10, 0, 0]
+    assert niceness("mllm", 1, 7) == niceness("profile", 1, 7) == 7
 
 
 def test_two_mllm_replicas_are_each_scraped_and_reported(tmp_path: Path) -> None:
