@@ -11,7 +11,6 @@ from __future__ import annotations
 import hashlib
 import math
 import re
-import time
 from collections.abc import Callable
 from typing import NamedTuple, Protocol
 
@@ -47,7 +46,6 @@ class Prepared(NamedTuple):
     frame: str | None
     budget_ms: float | None
     rule: RuleDecision
-    rule_ms: float  # [ms] the rule library's own time on the scene
     digest: str | None  # input_digest of the scene and frame (None: not asked for)
 
 
@@ -85,7 +83,5 @@ def prepare(body: bytes, *, limits: Limits, assess: Callable[[Scene], RuleDecisi
         return None
     hashed = input_digest(request.scene.model_dump_json().encode(), request.frame) \
         if digest else None
-    t = time.perf_counter()
-    rule = assess(request.scene)
     return Prepared(request.stream_id, request.timestamp, request.frame, request.budget_ms,
-                    rule, (time.perf_counter() - t) * 1e3, hashed)
+                    assess(request.scene), hashed)

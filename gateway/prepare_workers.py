@@ -90,7 +90,6 @@ class _Worker:
         self.reader: asyncio.Task[None] | None = None
         self._pending: deque[asyncio.Future[Any]] = deque()
         self.ready = False  # answered a body well since it was started (its warm-up body)
-        self.starts = 0
         self.cost_s = 0.0  # [s] running mean of its time per body (wall clock, its own)
 
     @property
@@ -119,7 +118,6 @@ class _Worker:
             raise
         finally:
             child.close()
-        self.starts += 1
         try:
             reader, self._writer = await asyncio.open_connection(sock=parent)
         except BaseException:  # (cancelled: the gateway is stopping)
@@ -300,14 +298,9 @@ class PrepareWorkers:
 # -- the worker process --------------------------------------------------------------------
 
 def _serve(sock: socket.socket, limits: Limits, digest: bool) -> None:
-    from services.rule_aeb import assess
-    from services.rule_aeb.settings import RuleServiceSettings
+    from .clients import LocalRuleClient
 
-    config = RuleServiceSettings().core
-
-    def decide(scene: Any) -> Any:
-        return assess(scene, config)
-
+    decide = LocalRuleClient.from_environment().assess_now  # as the gateway's own fallback
     stream = sock.makefile("rb")
     gc.freeze()  # the imports live as long as the process
     while True:

@@ -293,29 +293,24 @@ class DecideService:
         if timeout > 0:
             try:
                 prepared = await workers.prepare(body, timeout_s=timeout)
+                outcome = "ok"
             except WorkerGone:
                 outcome = "error"
             except WorkersBusy:
                 outcome = "busy"
             except TimeoutError:
                 outcome = "timeout"
-            else:
-                if prepared is None:
-                    return None
-                self.metrics.rule_call("ok").inc()
-                self.check_request(prepared, client)
-                return await self._decide(prepared, prepared.rule, (self._clock() - t) * 1e3,
-                                          None, prepared.digest, t0, client_request_id, client)
-        prepared = prepare(body, limits=s.limits, assess=self._local.assess_now,
-                           digest=self._log is not None)
+        if outcome != "ok":  # this loop prepares it
+            prepared = prepare(body, limits=s.limits, assess=self._local.assess_now,
+                               digest=self._log is not None)
         if prepared is None:
             return None
         self.metrics.rule_call(outcome).inc()
         self.check_request(prepared, client)
-        fallback = None if outcome == "busy" else FallbackReason.RULE_SERVICE_UNAVAILABLE
+        fallback = None if outcome in ("ok", "busy") else FallbackReason.RULE_SERVICE_UNAVAILABLE
         return await self._decide(prepared, prepared.rule, (self._clock() - t) * 1e3, fallback,
                                   prepared.digest, t0, client_request_id, client,
-                                  in_process=True)
+                                  in_process=outcome != "ok")
 
     def _deadline(self, request: RequestHead, t0: float) -> float:
         return t0 + (self._budget_ms(request) - self.settings.margin_ms) / 1e3
@@ -372,11 +367,11 @@ class DecideService:
                              ) -> tuple[RuleDecision, float, FallbackReason | None]:
         s = self.settings
         t = self._clock()
-        timeout = min(s.rule_timeout_ms, (deadline - t) * 1e3 - s.local_rule_reserve_ms) / 1e3
         if self._workers is not None:  # the route's body (see decide_body): this loop's
             self.metrics.rule_call("in_loop").inc()
             decision = self._local.assess_now(scene)
             return decision, (self._clock() - t) * 1e3, None
+        timeout = min(s.rule_timeout_ms, (deadline - t) * 1e3 - s.local_rule_reserve_ms) / 1e3
         if timeout <= 0:
             outcome = "no_time"
         elif not self.rule_breaker.allow():

@@ -129,8 +129,8 @@ class Target:
     name: str  # gateway, rule, mllm (mllm-0, mllm-1, ... for several replicas), ...
     url: str | None  # base URL; None: not watched over HTTP
     pid: int | None = None  # its local process, when known
-    children: bool = True  # count its live descendants' CPU and memory too (a service's
-    # worker processes; not the load test's, whose children are the stack it started)
+    children: bool = True  # count its descendants' CPU and memory too (a service's worker
+    # processes; not the load test's, whose children are the stack it started)
 
 
 class Watcher:

@@ -50,8 +50,7 @@ def crowded_body(stream: str, t: float, agents: int = 256) -> bytes:
 def comparable(prepared: Prepared | None) -> Any:
     """A Prepared without the rule's own timings (they differ run to run)."""
     assert prepared is not None
-    return prepared._replace(rule=prepared.rule.model_copy(update={"compute_ms": 0.0}),
-                             rule_ms=0.0)
+    return prepared._replace(rule=prepared.rule.model_copy(update={"compute_ms": 0.0}))
 
 
 def alive(pid: int | None) -> bool:
