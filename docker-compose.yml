@@ -32,7 +32,8 @@
 # CPU priority, as `dual-aeb up` nices the MLLM: every MLLM container has a CPU weight of
 # 110 against the default 1024 of the rule service and the gateway (cgroup cpu.shares: the
 # weight of niceness 10), so that on a shared CPU its seconds of compute do not starve the
-# millisecond path.
+# millisecond path, and its threads run at SCHED_IDLE (DUAL_AEB_MLLM_CPU_IDLE, as
+# `dual-aeb up --mllm-cpu-idle`): a woken rule-path thread preempts them at once.
 
 x-healthcheck: &healthcheck
   interval: 10s
@@ -50,6 +51,7 @@ x-mllm: &mllm
     DUAL_AEB_MLLM_CONNECTIONS__ALLOW_UNAUTHENTICATED_BIND: "true"
     DUAL_AEB_MLLM_PORT: "8102"
     DUAL_AEB_MLLM_CACHE_DIR: /var/cache/dual-aeb
+    DUAL_AEB_MLLM_CPU_IDLE: "true"
   volumes:
     - mllm-cache:/var/cache/dual-aeb
   healthcheck:
@@ -116,6 +118,7 @@ services:
       DUAL_AEB_MLLM_CONNECTIONS__ALLOW_UNAUTHENTICATED_BIND: "true"
       DUAL_AEB_MLLM_PORT: "8102"
       DUAL_AEB_MLLM_CACHE_DIR: /var/cache/dual-aeb
+      DUAL_AEB_MLLM_CPU_IDLE: "true"
       NVIDIA_VISIBLE_DEVICES: all
       NVIDIA_DRIVER_CAPABILITIES: compute,utility
     volumes:

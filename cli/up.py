@@ -36,6 +36,8 @@ The MLLM service runs `--mllm-nice` (10) steps below the others' CPU priority: o
 machine's shared CPU its seconds of compute must not starve the rule service and the
 gateway, whose answers are due within milliseconds. Each child has a session of its own, so
 where the kernel groups CPU time by session (autogroup) the child's session is lowered too.
+Its threads also run at SCHED_IDLE (`--mllm-cpu-idle`, on by default): any other process
+that wakes on their CPU preempts them at once, where niceness alone lets them finish a slice.
 """
 
 from __future__ import annotations
@@ -133,6 +135,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="niceness (0-19) added to the MLLM service's CPU priority, the "
                         "rule service and the gateway keeping this process's: on a shared "
                         "CPU the slow path must not starve the quick one")
+    parser.add_argument("--mllm-cpu-idle", action=argparse.BooleanOptionalAction,
+                        default=True,
+                        help="run the MLLM service's threads at SCHED_IDLE (`dual-aeb serve "
+                        "mllm --cpu-idle true`): any other process that wakes preempts them "
+                        "at once")
     parser.add_argument("--restart-initial-s", type=_seconds, default=RESTART_INITIAL_S,
                         help="[s] delay before restarting a child that exited; doubles with "
                         "each consecutive death")
@@ -189,7 +196,8 @@ def _children(args: argparse.Namespace) -> list[tuple[str, str, list[str]]]:
     if not args.no_mllm:
         model = ["--model", str(args.model)] if args.model else []
         out.append(("mllm", mllm_url, [*serve, "mllm", "--host", args.host, "--port",
-                                       str(args.mllm_port), *model]))
+                                       str(args.mllm_port), *model,
+                                       "--cpu-idle", str(args.mllm_cpu_idle).lower()]))
     out.append(("gateway", url % args.gateway_port,
                 [*serve, "gateway", "--host", args.host, "--port", str(args.gateway_port),
                  "--rule-url", url % args.rule_port, "--mllm-url", mllm_url,

@@ -51,6 +51,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     target.add_argument("--mllm-nice", type=niceness_value, default=MLLM_NICE,
                         help="with --start-stack: the MLLM services' niceness (and their "
                         "sessions'), as `dual-aeb up --mllm-nice`")
+    target.add_argument("--mllm-cpu-idle", action=argparse.BooleanOptionalAction, default=True,
+                        help="with --start-stack: the embedded MLLM's threads at SCHED_IDLE, as "
+                        "`dual-aeb up --mllm-cpu-idle`")
     target.add_argument("--prepare-workers", type=workers_value, default=PREPARE_WORKERS,
                         help="with --start-stack: the gateway's prepare workers, as `dual-aeb "
                         "up --prepare-workers` (0: the gateway calls the rule service)")
@@ -153,6 +156,9 @@ def _check(args: argparse.Namespace) -> list[int]:
     elif args.mllm_nice != MLLM_NICE:
         raise UsageError("--mllm-nice: needs --start-stack; for services you started, start "
                          "the MLLM with the niceness you want (`dual-aeb up --mllm-nice`)")
+    elif not args.mllm_cpu_idle:
+        raise UsageError("--no-mllm-cpu-idle: needs --start-stack; for services you started, "
+                         "start the MLLM as you want it (`dual-aeb up --no-mllm-cpu-idle`)")
     elif args.prepare_workers != PREPARE_WORKERS:
         raise UsageError("--prepare-workers: needs --start-stack; for a gateway you started, "
                          "give it `--prepare-workers` yourself")
@@ -437,7 +443,8 @@ def run(args: argparse.Namespace) -> int:
                                     ready_timeout_s=args.ready_timeout_s,
                                     replicas=args.mllm_replicas,
                                     prepare_workers=args.prepare_workers,
-                                    mllm_nice=args.mllm_nice)
+                                    mllm_nice=args.mllm_nice,
+                                    mllm_cpu_idle=args.mllm_cpu_idle)
             except (RuntimeError, TimeoutError) as exc:
                 print(f"{PROG}: --start-stack: {exc}", file=sys.stderr)
                 return 1
@@ -453,6 +460,7 @@ def run(args: argparse.Namespace) -> int:
                           "stack": "started by the load test on this machine",
                           "prepare_workers": args.prepare_workers,
                           "mllm_nice": args.mllm_nice,
+                          "mllm_cpu_idle": args.mllm_cpu_idle,
                           "mllm_service": args.stack_mllm}
             else:
                 urls, target = _external(args)

@@ -58,6 +58,8 @@ def _workers(report: dict) -> str:
         else ", gateway calling the rule service"
     if target.get("mllm_nice") is not None and target.get("mllm_service") != "none":
         text += f", MLLM at niceness {target['mllm_nice']}"
+        if target.get("mllm_cpu_idle") and target.get("mllm_service") == "embedded":
+            text += " and SCHED_IDLE"
     return text
 
 

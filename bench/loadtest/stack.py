@@ -77,7 +77,8 @@ def niceness(name: str, replicas: int, mllm_nice: int) -> int:
 
 def plan_stack(ports: list[int], log_dir: Path, *, mllm: str, replicas: int,
                profile: str | None, fake_delay_s: float,
-               prepare_workers: int = PREPARE_WORKERS) -> tuple[Plan, list[str], list[str]]:
+               prepare_workers: int = PREPARE_WORKERS,
+               mllm_cpu_idle: bool = True) -> tuple[Plan, list[str], list[str]]:
     """The commands, in start order, for `ports` (gateway, rule, then one per replica and
     one per proxy: 2 + 2 * replicas); with the replicas' service URLs and the URLs the
     gateway calls for them. Pure."""
@@ -95,7 +96,8 @@ def plan_stack(ports: list[int], log_dir: Path, *, mllm: str, replicas: int,
     upstreams: list[str] = []
     if mllm != "none":
         for name, port in zip(mllm_service_names(replicas), mllm_ports, strict=True):
-            command = [*serve, "mllm", "--host", HOST, "--port", str(port)] \
+            command = [*serve, "mllm", "--host", HOST, "--port", str(port),
+                       "--cpu-idle", str(mllm_cpu_idle).lower()] \
                 if mllm == "embedded" else \
                 ["gateway.fakes", "mllm", "--host", HOST, "--port", str(port), "--behaviour",
                  "healthy", "--delay-s", str(fake_delay_s), "--action", "normal"]
@@ -122,7 +124,8 @@ def plan_stack(ports: list[int], log_dir: Path, *, mllm: str, replicas: int,
 
 def start_stack(log_dir: Path, *, mllm: str, profile: str | None, fake_delay_s: float,
                 ready_timeout_s: float, replicas: int = 1,
-                prepare_workers: int = PREPARE_WORKERS, mllm_nice: int = MLLM_NICE) -> Stack:
+                prepare_workers: int = PREPARE_WORKERS, mllm_nice: int = MLLM_NICE,
+                mllm_cpu_idle: bool = True) -> Stack:
     """Start the services (together, the gateway once the rule service is ready, embedded
     replicas after the first is ready: they share its model cache) and wait until each
     answers `/readyz`; stops those started if one fails (RuntimeError / TimeoutError,
@@ -133,7 +136,8 @@ def start_stack(log_dir: Path, *, mllm: str, profile: str | None, fake_delay_s: 
     log_dir.mkdir(parents=True, exist_ok=True)
     plan, services, upstreams = plan_stack(
         free_ports(2 + 2 * replicas), log_dir, mllm=mllm, replicas=replicas, profile=profile,
-        fake_delay_s=fake_delay_s, prepare_workers=prepare_workers)
+        fake_delay_s=fake_delay_s, prepare_workers=prepare_workers,
+        mllm_cpu_idle=mllm_cpu_idle)
     urls = {name: base for name, base, _ in plan}
     stack = Stack(gateway=urls["gateway"], rule=urls["rule"], mllms=tuple(services),
                   mllm_upstreams=tuple(upstreams))

@@ -27,11 +27,14 @@ def settings_from_args(args: argparse.Namespace) -> MLLMSettings:
 
 
 def run(args: argparse.Namespace) -> int:
+    from services.common.cpu import run_when_idle
     from services.common.server import serve
 
     from .app import create_app
 
     settings = settings_from_args(args)
+    if settings.cpu_idle:  # before torch starts its threads: they inherit it
+        run_when_idle()
     serve(create_app(settings), service="mllm", host=settings.host, port=settings.port,
           connections=settings.connections, log_level="info", access_log=False)
     return 0

@@ -67,6 +67,11 @@ class MLLMSettings(BaseSettings):
     torch_threads: int = Field(
         0, ge=0, description="CPU threads for torch; 0: torch's default (all cores). 1 is "
         "steadier on a shared machine")
+    cpu_idle: bool = Field(
+        False, description="run every thread at SCHED_IDLE (Linux): preempted at once by any "
+        "other process that wakes, so that on a CPU shared with the rule path and the gateway "
+        "the model computes only in their idle time (services/common/cpu.py); `dual-aeb up` "
+        "and the compose file turn it on")
 
     # generation
     max_new_tokens: int = Field(

@@ -44,6 +44,7 @@ def _dead_url() -> str:
     (["--mllm-replicas", "2"], "--mllm-replicas"),
     (["--prepare-workers", "0"], "--prepare-workers"),
     (["--mllm-nice", "19"], "--mllm-nice"),
+    (["--no-mllm-cpu-idle"], "--no-mllm-cpu-idle"),
     (["--start-stack", "--mllm-replicas", "0"], "--mllm-replicas"),
     (["--start-stack", "--stack-mllm", "none", "--mllm-replicas", "2"], "--mllm-replicas"),
     (["--mllm-url", "http://127.0.0.1:1", "--mllm-url", "ftp://host:2"], "--mllm-url"),
@@ -171,6 +172,16 @@ def test_the_stack_gives_each_replica_its_own_proxy(tmp_path: Path) -> None:
                             fake_delay_s=0.1, prepare_workers=0)
     gateway = plan[-1][2]
     assert gateway[gateway.index("--prepare-workers") + 1] == "0"
+
+
+def test_the_embedded_mllm_runs_at_sched_idle_unless_told_not_to(tmp_path: Path) -> None:
+    def mllm_command(**options: bool) -> list[str]:
+        plan, _, _ = plan_stack([1, 2, 3, 4], tmp_path, mllm="embedded", replicas=1,
+                                profile=None, fake_delay_s=0.1, **options)
+        return dict((name, command) for name, _, command in plan)["mllm"]
+
+    assert mllm_command()[-2:] == ["--cpu-idle", "true"]  # as `dual-aeb up`
+    assert mllm_command(mllm_cpu_idle=False)[-2:] == ["--cpu-idle", "false"]
 
 
 def test_the_slow_path_runs_niced_and_the_quick_path_not() -> None:

@@ -152,11 +152,12 @@ def instructions(text: str) -> list[tuple[str, str]]:
 
 def test_every_mllm_container_yields_the_cpu_to_the_quick_path(services: dict) -> None:
     """As `dual-aeb up` nices the MLLM: a lower CPU weight for every MLLM container (the
-    weight of niceness 10), the default for the rule service and the gateway; and
-    `docker-compose config` keeps it."""
+    weight of niceness 10) and its threads at SCHED_IDLE, the defaults for the rule service
+    and the gateway; and `docker-compose config` keeps it."""
     for name, service in services.items():
         if name.startswith("mllm"):
             assert service.get("cpu_shares") == 110, name
+            assert service["environment"]["DUAL_AEB_MLLM_CPU_IDLE"] == "true", name
         else:
             assert "cpu_shares" not in service, name
 

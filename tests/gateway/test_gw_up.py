@@ -71,8 +71,13 @@ def run_up(tmp_path: Path, *extra: str, stop: signal.Signals, timeout_s: float) 
         own = os.getpriority(os.PRIO_PROCESS, 0)
         nice = {served(kid): os.getpriority(os.PRIO_PROCESS, kid) for kid in kids}
         assert nice["rule"] == nice["gateway"] == own
+        policy = {served(kid): {os.sched_getscheduler(int(task.name))
+                                for task in Path(f"/proc/{kid}/task").iterdir()}
+                  for kid in kids}
+        assert policy["rule"] == policy["gateway"] == {os.SCHED_OTHER}
         if "--no-mllm" not in extra:
             assert nice["mllm"] == min(19, own + 10)  # --mllm-nice's default
+            assert policy["mllm"] == {os.SCHED_IDLE}  # every thread (--mllm-cpu-idle)
         proc.send_signal(stop)
         assert proc.wait(timeout=20) == 0
         assert_children_stop(kids)
@@ -159,6 +164,10 @@ def test_up_lowers_the_mllm_services_cpu_priority_only() -> None:
 
     parser = argparse.ArgumentParser()
     up.add_arguments(parser)
+    for flags, idle in (([], "true"), (["--no-mllm-cpu-idle"], "false")):
+        commands = {name: cmd for name, _, cmd in up._children(parser.parse_args(flags))}
+        assert commands["mllm"][-2:] == ["--cpu-idle", idle]
+        assert "--cpu-idle" not in commands["rule"] + commands["gateway"]
     assert up.niceness(parser.parse_args([])) == {"mllm": 10}
     assert up.niceness(parser.parse_args(["--mllm-nice", "0"])) == {"mllm": 0}
     with pytest.raises(SystemExit):
