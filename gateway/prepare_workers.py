@@ -20,16 +20,17 @@ share only on the CPU where the session has been busy, against an MLLM computing
 in its own.
 
 The loop sends each body with its length and the time (`time.monotonic`, the same clock in
-every process) after which nobody waits for it; the worker answers each in order with a
+every process) after which the worker could no longer answer it in time (the end of the
+wait less the worker's mean time per body); the worker answers each in order with a
 length-prefixed pickle: ("ok", Prepared), ("invalid", None), ("error", text) or, for a body
 it reached too late and skipped, ("expired", None), with its time on the body. A body goes
 to the worker that would answer first by the bodies it holds and its mean time per body,
 and to none when every worker already holds `max_held` bodies, or when none is idle and
-none would answer in time (`WorkersBusy`: the caller prepares it itself). So no long queue
-builds up behind a worker the CPU does not run (the event loop shares the work instead),
-and no worker's time goes to an answer nobody waits for; an answer that arrives after its
-request gave up is dropped. A worker that exits fails its outstanding requests with
-`WorkerGone` (the caller decides them itself) and is started again after `RESTART_DELAY_S`
+none would answer in time (`WorkersBusy`: the caller prepares it itself). So no queue
+builds up behind a worker longer than a request can wait, and no worker's time goes to an
+answer that would come after its wait (the loop would prepare that body too); one that
+arrives after its request gave up is dropped. A worker that exits fails its outstanding
+requests with `WorkerGone` (the caller decides them itself) and is started again after `RESTART_DELAY_S`
 (a worker that hangs is not: its bodies time out and fall to the loop). A worker reads
 end-of-file and exits when the gateway closes its end or goes away.
 """
@@ -64,7 +65,7 @@ logger = logging.getLogger("dual_aeb.gateway")
 RESTART_DELAY_S = 1.0  # [s] before a worker that exited is started again
 START_TIMEOUT_S = 60.0  # [s] for a new worker to import and answer its first body
 COST_SMOOTHING = 0.2  # weight of the newest body in a worker's running mean time per body
-MAX_HELD = 4  # bodies a worker holds at most (about 10 ms of work); past it the loop prepares
+MAX_HELD = 16  # bodies a worker holds at most (about 40 ms of work); past it the loop prepares
 _HEAD = struct.Struct("!I")  # an answer's length
 _REQUEST = struct.Struct("!Id")  # a body's length, and when it expires (time.monotonic)
 _ROOT = str(Path(__file__).resolve().parents[1])  # where `gateway` is importable from
@@ -129,13 +130,18 @@ class _Worker:
     def submit(self, body: bytes, *, timeout_s: float,
                warm_up: bool = False) -> asyncio.Future[Any]:
         """Send `body`; the future gets the worker's answer, (kind, value). The worker skips
-        the body ("expired") if it reaches it after `timeout_s`. Until it has answered its
+        the body ("expired") if it reaches it too late to answer within `timeout_s` (by its
+        mean time per body, when it holds others). Until it has answered its
         warm-up body (`warm_up`) a worker takes nothing else."""
         if self._writer is None or self._writer.is_closing() or not (self.ready or warm_up):
             raise WorkerGone(f"prepare worker {self.index} is not running")
+        # it skips the body once it could not answer in time, past the wait less its mean
+        # time per body; an idle one gets the whole wait (else a mean left high by a stall
+        # would have it skip every body, and never measure one again)
+        expiry = time.monotonic() + timeout_s - (self.cost_s if self._pending else 0.0)
         future: asyncio.Future[Any] = asyncio.get_running_loop().create_future()
         self._pending.append(future)
-        self._writer.write(_REQUEST.pack(len(body), time.monotonic() + timeout_s) + body)
+        self._writer.write(_REQUEST.pack(len(body), expiry) + body)
         return future
 
     async def _read(self, reader: asyncio.StreamReader) -> None:

@@ -190,6 +190,10 @@ def test_a_worker_skips_a_body_nobody_waits_for_any_more() -> None:
             assert worker.cost_s == cost  # a skipped body says nothing of its time per body
             kind, prepared = await worker.submit(body("car", 1.0), timeout_s=30.0)
             assert kind == "ok" and prepared.stream_id == "car"
+            worker.cost_s = 60.0  # behind another body it could not answer within 30 s
+            first = worker.submit(body("first", 1.0), timeout_s=30.0)
+            second = worker.submit(body("second", 1.0), timeout_s=30.0)
+            assert (await first)[0] == "ok" and await second == ("expired", None)
     run(main)
 
 
