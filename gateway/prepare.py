@@ -21,7 +21,19 @@ from services.common.http import validate_body
 
 __all__ = ["Prepared", "RequestHead", "budget_hint", "input_digest", "prepare"]
 
-_BUDGET = re.compile(rb'"budget_ms"\s*:\s*(-?[0-9][0-9.eE+-]*)')
+
+def _spelled(key: str) -> bytes:
+    """A pattern for `key` as a JSON string's content: each character itself or its
+    `\\uXXXX` escape (hex digits in either case)."""
+    def escape(char: str) -> str:
+        digits = "".join(f"[{d.lower()}{d.upper()}]" if d.isalpha() else d
+                         for d in f"{ord(char):04x}")
+        return f"(?:{re.escape(char)}|\\\\u{digits})"
+    return "".join(escape(char) for char in key).encode()
+
+
+_BUDGET = re.compile(rb'"' + _spelled("budget_ms") + rb'"\s*:\s*(-?[0-9][0-9.eE+-]*)')
+_NUMBER = re.compile(rb"-?(0|[1-9][0-9]*)(\.[0-9]+)?([eE][+-]?[0-9]+)?")  # JSON's
 
 
 class RequestHead(Protocol):
@@ -59,18 +71,13 @@ def input_digest(scene_json: bytes, frame: str | None) -> str:
 
 
 def budget_hint(body: bytes, default_ms: float) -> float:
-    """[ms] the smallest positive `budget_ms` a raw body names anywhere, else `default_ms`:
-    what bounds the wait for its preparation before it is parsed (a key elsewhere in the
-    body can only shorten that wait; the parsed `budget_ms` decides everything after)."""
-    named = []
-    for match in _BUDGET.finditer(body):
-        try:
-            value = float(match.group(1))
-        except ValueError:
-            continue
-        if value > 0 and math.isfinite(value):
-            named.append(value)
-    return min(named) if named else default_ms
+    """[ms] the smallest positive `budget_ms` a raw body names anywhere, however it spells
+    the key (JSON escapes included), else `default_ms`: what bounds the wait for its
+    preparation before it is parsed (a key elsewhere in the body can only shorten that wait;
+    the parsed `budget_ms` decides everything after)."""
+    named = [float(m.group(1)) for m in _BUDGET.finditer(body) if _NUMBER.fullmatch(m.group(1))]
+    usable = [value for value in named if value > 0 and math.isfinite(value)]
+    return min(usable) if usable else default_ms
 
 
 def prepare(body: bytes, *, limits: Limits, assess: Callable[[Scene], RuleDecision],

@@ -30,9 +30,12 @@ none would answer in time (`WorkersBusy`: the caller prepares it itself). So no 
 builds up behind a worker longer than a request can wait, and no worker's time goes to an
 answer that would come after its wait (the loop would prepare that body too); one that
 arrives after its request gave up is dropped. A worker that exits fails its outstanding
-requests with `WorkerGone` (the caller decides them itself) and is started again after `RESTART_DELAY_S`
-(a worker that hangs is not: its bodies time out and fall to the loop). A worker reads
-end-of-file and exits when the gateway closes its end or goes away.
+requests with `WorkerGone` (the caller decides them itself) and is started again after
+`RESTART_DELAY_S`, a delay that doubles (up to `RESTART_MAX_S`) while the new one does not
+get ready. A worker that has held a body for `HUNG_S` (bodies take milliseconds) is hung:
+it is killed and so restarted; meanwhile its bodies time out and fall to the loop, and once
+it holds `max_held` it gets no more. A worker reads end-of-file and exits when the gateway
+closes its end or goes away.
 """
 
 from __future__ import annotations
@@ -58,11 +61,13 @@ from proto import Limits
 
 from .prepare import Prepared, prepare
 
-__all__ = ["RESTART_DELAY_S", "PrepareWorkers", "WorkerGone", "WorkersBusy", "main"]
+__all__ = ["HUNG_S", "RESTART_DELAY_S", "RESTART_MAX_S", "PrepareWorkers", "WorkerGone", "WorkersBusy", "main"]
 
 logger = logging.getLogger("dual_aeb.gateway")
 
-RESTART_DELAY_S = 1.0  # [s] before a worker that exited is started again
+RESTART_DELAY_S = 1.0  # [s] before a worker that exited is started again; doubled after
+RESTART_MAX_S = 30.0  # each start that did not get it ready, up to this
+HUNG_S = 5.0  # [s] a worker that has held a body this long is killed (and restarted)
 START_TIMEOUT_S = 60.0  # [s] for a new worker to import and answer its first body
 COST_SMOOTHING = 0.2  # weight of the newest body in a worker's running mean time per body
 MAX_HELD = 16  # bodies a worker holds at most (about 40 ms of work); past it the loop prepares
@@ -90,12 +95,17 @@ class _Worker:
         self._writer: asyncio.StreamWriter | None = None
         self.reader: asyncio.Task[None] | None = None
         self._pending: deque[asyncio.Future[Any]] = deque()
+        self._sent_at: deque[float] = deque()  # time.monotonic() each pending body was sent
         self.ready = False  # answered a body well since it was started (its warm-up body)
         self.cost_s = 0.0  # [s] running mean of its time per body (wall clock, its own)
 
     @property
     def outstanding(self) -> int:
         return len(self._pending)
+
+    def held_s(self, now: float) -> float:
+        """[s] the oldest body it holds has waited for its answer (0 when it holds none)."""
+        return now - self._sent_at[0] if self._sent_at else 0.0
 
     def expected_s(self) -> float:
         """[s] until it would answer one more body: those it holds, then that one."""
@@ -138,9 +148,11 @@ class _Worker:
         # it skips the body once it could not answer in time, past the wait less its mean
         # time per body; an idle one gets the whole wait (else a mean left high by a stall
         # would have it skip every body, and never measure one again)
-        expiry = time.monotonic() + timeout_s - (self.cost_s if self._pending else 0.0)
+        now = time.monotonic()
+        expiry = now + timeout_s - (self.cost_s if self._pending else 0.0)
         future: asyncio.Future[Any] = asyncio.get_running_loop().create_future()
         self._pending.append(future)
+        self._sent_at.append(now)
         self._writer.write(_REQUEST.pack(len(body), expiry) + body)
         return future
 
@@ -150,6 +162,7 @@ class _Worker:
                 size, = _HEAD.unpack(await reader.readexactly(_HEAD.size))
                 kind, value, busy_s = pickle.loads(await reader.readexactly(size))
                 future = self._pending.popleft()
+                self._sent_at.popleft()
                 if kind in ("ok", "invalid"):  # (a body it skipped or failed on says nothing)
                     self.cost_s = busy_s if not self.ready \
                         else self.cost_s + COST_SMOOTHING * (busy_s - self.cost_s)
@@ -165,6 +178,7 @@ class _Worker:
         self.ready = False
         if self._writer is not None:
             self._writer.close()
+        self._sent_at.clear()
         while self._pending:
             future = self._pending.popleft()
             if not future.done():
@@ -188,6 +202,11 @@ class _Worker:
     @property
     def running(self) -> bool:
         return self.reader is not None and not self.reader.done()
+
+    def kill(self) -> None:
+        """SIGKILL the process: its reader then sees end-of-file (and fails what it held)."""
+        if self._proc is not None and self._proc.returncode is None:
+            self._proc.kill()
 
     async def stop(self) -> None:
         if self._writer is not None:
@@ -253,18 +272,28 @@ class PrepareWorkers:
             logger.warning("prepare worker %d did not start: %s", worker.index, exc)
 
     async def _watch(self, worker: _Worker) -> None:
-        """Start `worker` again each time it exits, `RESTART_DELAY_S` later."""
+        """Start `worker` again each time it exits (after `RESTART_DELAY_S`, doubled up to
+        `RESTART_MAX_S` while it does not get ready), and kill it when it hangs (`HUNG_S`)."""
+        delay = RESTART_DELAY_S
         while not self._closing:
             if worker.running:
                 assert worker.reader is not None
-                await asyncio.wait({worker.reader})  # (cancelled: the reader goes on)
+                while not worker.reader.done():  # (cancelled: the reader goes on)
+                    await asyncio.wait({worker.reader}, timeout=HUNG_S / 4)
+                    held_s = worker.held_s(time.monotonic())
+                    if held_s > HUNG_S and not worker.reader.done():
+                        logger.warning("prepare worker %d (pid %s) has held a body for %.1f s;"
+                                       " killing it", worker.index, worker.pid, held_s)
+                        worker.kill()
                 if self._closing:
                     return
                 logger.warning("prepare worker %d (pid %s) exited; starting it again in %.1f s",
-                               worker.index, worker.pid, RESTART_DELAY_S)
-            await asyncio.sleep(RESTART_DELAY_S)
-            if not self._closing:
-                await self._start(worker)
+                               worker.index, worker.pid, delay)
+            await asyncio.sleep(delay)
+            if self._closing:
+                return
+            await self._start(worker)
+            delay = RESTART_DELAY_S if worker.ready else min(2 * delay, RESTART_MAX_S)
 
     async def prepare(self, body: bytes, *, timeout_s: float) -> Prepared | None:
         """The body's `Prepared`, or None when it does not validate, from the worker that

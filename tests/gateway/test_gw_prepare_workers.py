@@ -21,6 +21,7 @@ from gateway.clients import LocalRuleClient
 from gateway.config import GatewaySettings
 from gateway.decision_log import DecisionLog, read_log
 from gateway.prepare import Prepared, budget_hint, input_digest, prepare
+from gateway import prepare_workers
 from gateway.prepare_workers import PrepareWorkers, WorkerGone, WorkersBusy
 from gateway.service import DecideService
 from proto import Action, DecideRequest, DecideResponse, FallbackReason, Limits
@@ -104,6 +105,10 @@ def test_prepare_is_the_request_its_digest_and_its_rule_decision() -> None:
     (body("car", 1.0, budget_ms=None), 50.0),  # none named: the gateway's
     (b'{"budget_ms": 1e1, "scene": {"agents": [{"budget_ms": 30}]}}', 10.0),  # the smallest
     (b'{"budget_ms": -5, "x": {"budget_ms": "7"}}', 50.0),  # none usable
+    (rb'{"budget\u005fms": 20, "scene": {}}', 20.0),  # the key spelled with JSON escapes
+    (rb'{"\u0062udget\u005Fms": 1.25e1}', 12.5),
+    (rb'{"budget\\u005fms": 20}', 50.0),  # an escaped backslash: another key
+    (b'{"budget_ms": 1.2.3}', 50.0),  # not a JSON number
 ])
 def test_the_budget_a_body_names_before_it_is_parsed(raw: bytes, hint: float) -> None:
     assert budget_hint(raw, 50.0) == hint
@@ -208,6 +213,59 @@ def test_a_worker_that_dies_fails_its_request_and_is_started_again() -> None:
             assert workers.pids[0] != pid and not alive(pid)
             again = await workers.prepare(body("car", 1.0), timeout_s=30.0)
             assert again is not None and again.stream_id == "car"
+    run(main)
+
+
+def test_a_worker_that_hangs_is_killed_and_started_again(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(prepare_workers, "HUNG_S", 0.4)
+
+    async def main() -> None:
+        async with started(1) as workers:
+            pid = workers.pids[0]
+            assert pid is not None
+            os.kill(pid, signal.SIGSTOP)  # alive, answering nothing
+            try:
+                with pytest.raises(TimeoutError):
+                    await workers.prepare(body("car", 1.0), timeout_s=0.1)
+                await until(lambda: workers.pids[0] != pid and workers.running == 1)
+            finally:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGCONT)
+            assert not alive(pid)
+            again = await workers.prepare(body("car", 1.0), timeout_s=30.0)
+            assert again is not None and again.stream_id == "car"
+    run(main)
+
+
+def test_a_worker_that_keeps_failing_to_start_is_retried_less_and_less_often(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(prepare_workers, "RESTART_DELAY_S", 0.01)
+    monkeypatch.setattr(prepare_workers, "RESTART_MAX_S", 0.04)
+    delays: list[float] = []
+
+    class RecordedSleeps:  # asyncio as the workers' module sees it, its sleeps recorded
+        def __getattr__(self, name: str) -> Any:
+            return getattr(asyncio, name)
+
+        @staticmethod
+        async def sleep(delay: float) -> None:
+            delays.append(delay)
+            await asyncio.sleep(delay)
+
+    async def main() -> None:
+        async with started(1) as workers:
+            (worker,) = workers._workers
+            monkeypatch.setattr(prepare_workers, "asyncio", RecordedSleeps())
+
+            async def fail() -> None:
+                raise OSError("cannot start")
+            monkeypatch.setattr(worker, "start", fail)
+            worker.kill()
+            await until(lambda: len(delays) >= 5)
+            assert delays[:5] == [0.01, 0.02, 0.04, 0.04, 0.04]
+            monkeypatch.undo()  # a start that succeeds brings the first delay back
+            await until(lambda: workers.running == 1)
     run(main)
 
 
