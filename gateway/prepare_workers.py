@@ -61,7 +61,8 @@ from proto import Limits
 
 from .prepare import Prepared, prepare
 
-__all__ = ["HUNG_S", "RESTART_DELAY_S", "RESTART_MAX_S", "PrepareWorkers", "WorkerGone", "WorkersBusy", "main"]
+__all__ = ["HUNG_S", "RESTART_DELAY_S", "RESTART_MAX_S", "PrepareWorkers", "WorkerGone",
+           "WorkersBusy", "main"]
 
 logger = logging.getLogger("dual_aeb.gateway")
 

@@ -17,11 +17,11 @@ import httpx
 import pytest
 from gw_helpers import FRAME, FakeRule, decide_body, free_port, live
 
+from gateway import prepare_workers
 from gateway.clients import LocalRuleClient
 from gateway.config import GatewaySettings
 from gateway.decision_log import DecisionLog, read_log
 from gateway.prepare import Prepared, budget_hint, input_digest, prepare
-from gateway import prepare_workers
 from gateway.prepare_workers import PrepareWorkers, WorkerGone, WorkersBusy
 from gateway.service import DecideService
 from proto import Action, DecideRequest, DecideResponse, FallbackReason, Limits
