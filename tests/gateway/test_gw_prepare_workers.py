@@ -202,6 +202,14 @@ def test_a_worker_skips_a_body_nobody_waits_for_any_more() -> None:
     run(main)
 
 
+async def replaced(workers: PrepareWorkers, pid: int) -> None:
+    """The one worker, `pid`, is gone, and the one started in its place prepares a body."""
+    await until(lambda: workers.pids[0] != pid and workers.running == 1)
+    assert not alive(pid)
+    again = await workers.prepare(body("car", 1.0), timeout_s=30.0)
+    assert again is not None and again.stream_id == "car"
+
+
 def test_a_worker_that_dies_fails_its_request_and_is_started_again() -> None:
     async def main() -> None:
         async with started(1) as workers:
@@ -209,10 +217,7 @@ def test_a_worker_that_dies_fails_its_request_and_is_started_again() -> None:
             os.kill(pid, signal.SIGKILL)  # type: ignore[arg-type]
             with pytest.raises(WorkerGone):
                 await workers.prepare(body("car", 1.0), timeout_s=30.0)
-            await until(lambda: workers.running == 1)
-            assert workers.pids[0] != pid and not alive(pid)
-            again = await workers.prepare(body("car", 1.0), timeout_s=30.0)
-            assert again is not None and again.stream_id == "car"
+            await replaced(workers, pid)  # type: ignore[arg-type]
     run(main)
 
 
@@ -228,13 +233,10 @@ def test_a_worker_that_hangs_is_killed_and_started_again(
             try:
                 with pytest.raises(TimeoutError):
                     await workers.prepare(body("car", 1.0), timeout_s=0.1)
-                await until(lambda: workers.pids[0] != pid and workers.running == 1)
+                await replaced(workers, pid)
             finally:
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(pid, signal.SIGCONT)
-            assert not alive(pid)
-            again = await workers.prepare(body("car", 1.0), timeout_s=30.0)
-            assert again is not None and again.stream_id == "car"
     run(main)
 
 
