@@ -45,6 +45,7 @@ import asyncio
 import contextlib
 import gc
 import logging
+import math
 import os
 import pickle
 import signal
@@ -61,8 +62,8 @@ from proto import Limits
 
 from .prepare import Prepared, prepare
 
-__all__ = ["HUNG_S", "RESTART_DELAY_S", "RESTART_MAX_S", "PrepareWorkers", "WorkerGone",
-           "WorkersBusy", "main"]
+__all__ = ["HUNG_S", "LOOP_SHARE_WINDOW_S", "RESTART_DELAY_S", "RESTART_MAX_S", "LoopShare",
+           "PrepareWorkers", "WorkerGone", "WorkersBusy", "main"]
 
 logger = logging.getLogger("dual_aeb.gateway")
 
@@ -71,6 +72,7 @@ RESTART_MAX_S = 30.0  # each start that did not get it ready, up to this
 HUNG_S = 5.0  # [s] a worker that has held a body this long is killed (and restarted)
 START_TIMEOUT_S = 60.0  # [s] for a new worker to import and answer its first body
 COST_SMOOTHING = 0.2  # weight of the newest body in a worker's running mean time per body
+LOOP_SHARE_WINDOW_S = 0.25  # [s] about how far back LoopShare looks
 MAX_HELD = 16  # bodies a worker holds at most (about 40 ms of work); past it the loop prepares
 _HEAD = struct.Struct("!I")  # an answer's length
 _REQUEST = struct.Struct("!Id")  # a body's length, and when it expires (time.monotonic)
@@ -217,6 +219,28 @@ class _Worker:
         await asyncio.to_thread(self._reap, wait_s=2.0, kill=True)
 
 
+class LoopShare:
+    """The share of its time the event loop has spent preparing bodies itself, over about the
+    last `window_s` (time decays it exponentially): `spent(seconds, now)`, then `over(now)`.
+    Pure: the caller gives the times (its clock)."""
+
+    def __init__(self, limit: float, *, window_s: float = LOOP_SHARE_WINDOW_S) -> None:
+        self.limit, self._window_s = limit, window_s
+        self._busy_s, self._at = 0.0, 0.0  # decayed seconds preparing, as of `_at`
+
+    def _decayed(self, now: float) -> float:
+        return self._busy_s * math.exp(-max(0.0, now - self._at) / self._window_s)
+
+    def spent(self, seconds: float, now: float) -> None:
+        self._busy_s, self._at = self._decayed(now) + seconds, now
+
+    def share(self, now: float) -> float:
+        return self._decayed(now) / self._window_s
+
+    def over(self, now: float) -> bool:
+        return self.share(now) >= self.limit
+
+
 class PrepareWorkers:
     """`count` prepare workers under one loop (see the module docstring)."""
 
@@ -296,21 +320,23 @@ class PrepareWorkers:
             await self._start(worker)
             delay = RESTART_DELAY_S if worker.ready else min(2 * delay, RESTART_MAX_S)
 
-    async def prepare(self, body: bytes, *, timeout_s: float) -> Prepared | None:
+    async def prepare(self, body: bytes, *, timeout_s: float,
+                      queue: bool = False) -> Prepared | None:
         """The body's `Prepared`, or None when it does not validate, from the worker that
         would answer first (by the bodies it holds and its mean time per body). Raises
         `WorkerGone` (no worker running, or it exited or failed), `WorkersBusy` (each holds
         `max_held` bodies, or none is idle and none would answer within `timeout_s`: nothing
-        sent) and TimeoutError (none did)."""
+        sent; with `queue`, never: the body waits behind the others) and TimeoutError (none
+        did)."""
         live = [w for w in self._workers if w.running and w.ready]
         if not live:
             raise WorkerGone("no prepare worker is running")
-        room = [w for w in live if w.outstanding < self._max_held]
+        room = live if queue else [w for w in live if w.outstanding < self._max_held]
         if not room:
             raise WorkersBusy(f"every prepare worker holds {self._max_held} bodies")
         worker = min(room, key=_Worker.expected_s)
         # an idle worker always takes the body: its mean could otherwise stay high for good
-        if worker.outstanding and worker.expected_s() > timeout_s:
+        if not queue and worker.outstanding and worker.expected_s() > timeout_s:
             raise WorkersBusy(f"the quickest prepare worker would answer in "
                               f"{worker.expected_s() * 1e3:.1f} ms")
         async with asyncio.timeout(timeout_s):  # (a late answer is dropped on arrival)

@@ -73,8 +73,8 @@ from .config import GatewaySettings
 from .decision_log import DecisionLog
 from .latency import LatencyEstimate, expected_in
 from .metrics import GatewayMetrics
-from .prepare import RequestHead, budget_hint, input_digest, prepare
-from .prepare_workers import PrepareWorkers, WorkerGone, WorkersBusy
+from .prepare import Prepared, RequestHead, budget_hint, input_digest, prepare
+from .prepare_workers import LoopShare, PrepareWorkers, WorkerGone, WorkersBusy
 from .replicas import Replica, ReplicaSet, replica_name
 from .streams import CachedVerdict, StreamState, StreamTable
 
@@ -88,6 +88,7 @@ _FALLBACK = {"timeout": FallbackReason.MLLM_TIMEOUT, "error": FallbackReason.MLL
 MLLM_CLIENT_SLACK_S = 0.25  # [s] past the MLLM's own deadline (it answers 504) we give up
 
 
+LATE_WAIT_S = 1.0  # [s] past its share (loop_prepare_share), how long a body waits at a worker
 INLINE_DIGEST_BYTES = 64 * 1024  # smaller inputs are hashed inline; larger ones on a thread
 LATE_WAKE = 1.5  # a rule timeout read this many times its length late: this process was
 # starved of CPU (its timer fired late), which says nothing of the rule service
@@ -152,6 +153,7 @@ class DecideService:
         self._rule = rule
         self._local = local_rule
         self._workers = prepare_workers
+        self._loop_share = LoopShare(settings.loop_prepare_share)
         self._log = log
         self._clock = clock
         self._arbitration = settings.arbitration
@@ -281,7 +283,10 @@ class DecideService:
         (`gateway.prepare.budget_hint`). When every worker is busy (`busy`) this loop does it
         itself, a share of the work, the same library on the same settings, with no fallback
         reason; when no worker is running, one fails or none answers in time, it does so as
-        a fallback (`rule_service_unavailable`)."""
+        a fallback (`rule_service_unavailable`). Except when this loop has spent
+        `loop_prepare_share` of its recent time preparing: then a body that was busy or timed
+        out waits at the quickest worker, behind what it holds, up to `LATE_WAIT_S`
+        (`queued`: late, but this loop stays free for every other answer)."""
         workers = self._workers
         assert workers is not None, "decide_body needs prepare workers"
         t0 = self._clock() if received_at is None else received_at
@@ -291,26 +296,39 @@ class DecideService:
                    - s.local_rule_reserve_ms) / 1e3 - workers.cost_s()
         outcome = "no_time"
         if timeout > 0:
-            try:
-                prepared = await workers.prepare(body, timeout_s=timeout)
-                outcome = "ok"
-            except WorkerGone:
-                outcome = "error"
-            except WorkersBusy:
-                outcome = "busy"
-            except TimeoutError:
-                outcome = "timeout"
-        if outcome != "ok":  # this loop prepares it
+            outcome, prepared = await self._from_workers(body, timeout, queue=False)
+        if outcome in ("busy", "timeout") and self._loop_share.over(self._clock()):
+            # this loop has prepared its share: the body waits at a worker, late
+            outcome, prepared = await self._from_workers(body, LATE_WAIT_S, queue=True)
+            outcome = "queued" if outcome == "ok" else outcome
+        if outcome not in ("ok", "queued"):  # this loop prepares it
+            started = self._clock()
             prepared = prepare(body, limits=s.limits, assess=self._local.assess_now,
                                digest=self._log is not None)
+            done = self._clock()
+            self._loop_share.spent(done - started, done)
         if prepared is None:
             return None
         self.metrics.rule_call(outcome).inc()
         self.check_request(prepared, client)
-        fallback = None if outcome in ("ok", "busy") else FallbackReason.RULE_SERVICE_UNAVAILABLE
+        fallback = None if outcome in ("ok", "queued", "busy") \
+            else FallbackReason.RULE_SERVICE_UNAVAILABLE
         return await self._decide(prepared, prepared.rule, (self._clock() - t) * 1e3, fallback,
                                   prepared.digest, t0, client_request_id, client,
-                                  in_process=outcome != "ok")
+                                  in_process=outcome not in ("ok", "queued"))
+
+    async def _from_workers(self, body: bytes, timeout_s: float, *,
+                            queue: bool) -> tuple[str, Prepared | None]:
+        """(outcome, prepared) of `PrepareWorkers.prepare`: ok, error, busy or timeout."""
+        assert self._workers is not None
+        try:
+            return "ok", await self._workers.prepare(body, timeout_s=timeout_s, queue=queue)
+        except WorkerGone:
+            return "error", None
+        except WorkersBusy:
+            return "busy", None
+        except TimeoutError:
+            return "timeout", None
 
     def _deadline(self, request: RequestHead, t0: float) -> float:
         return t0 + (self._budget_ms(request) - self.settings.margin_ms) / 1e3

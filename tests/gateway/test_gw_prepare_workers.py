@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import math
 import os
 import signal
 import time
@@ -22,7 +23,7 @@ from gateway.clients import LocalRuleClient
 from gateway.config import GatewaySettings
 from gateway.decision_log import DecisionLog, read_log
 from gateway.prepare import Prepared, budget_hint, input_digest, prepare
-from gateway.prepare_workers import PrepareWorkers, WorkerGone, WorkersBusy
+from gateway.prepare_workers import LoopShare, PrepareWorkers, WorkerGone, WorkersBusy
 from gateway.service import DecideService
 from proto import Action, DecideRequest, DecideResponse, FallbackReason, Limits
 from services.common.http import ServiceError
@@ -360,6 +361,41 @@ def test_with_every_worker_busy_the_loop_shares_the_work(tmp_path: Path) -> None
         metrics = svc.metrics.registry.get_sample_value
         assert metrics("dual_aeb_gateway_rule_calls_total", {"outcome": "busy"}) == 1
     run(main)
+
+
+def test_past_its_share_the_loop_leaves_a_busy_body_queued_at_a_worker(
+        tmp_path: Path) -> None:
+    """With the loop's share of preparing spent (here: none allowed), the body no worker had
+    room for waits behind the worker's instead of being prepared in the loop."""
+    async def main() -> None:
+        workers = PrepareWorkers(1, limits=LIMITS, digest=True, max_held=1)
+        svc = DecideService(GatewaySettings(log_path=None, loop_prepare_share=0.0),
+                            rule=FakeRule(), local_rule=LocalRuleClient(), mllm=None,
+                            log=DecisionLog(tmp_path / "d.jsonl"), prepare_workers=workers)
+        await svc.warm_up(DecideRequest.model_validate_json(body("x", 0.0)).scene)
+        first, second = await asyncio.gather(svc.decide_body(body("a", 1.0, ahead_m=12.0)),
+                                             svc.decide_body(body("b", 1.0, ahead_m=12.0)))
+        await svc.aclose()
+        assert first is not None and second is not None
+        assert {first.response.fallback_reason, second.response.fallback_reason} == {None}
+        by_stream = {r["stream_id"]: r["rule"]["in_process"]
+                     for r in read_log(tmp_path / "d.jsonl")}
+        assert by_stream == {"a": False, "b": False}
+        metrics = svc.metrics.registry.get_sample_value
+        assert metrics("dual_aeb_gateway_rule_calls_total", {"outcome": "queued"}) == 1
+        assert metrics("dual_aeb_gateway_rule_calls_total", {"outcome": "busy"}) is None
+    run(main)
+
+
+def test_the_loops_share_of_preparing_decays_with_time() -> None:
+    share = LoopShare(0.25, window_s=0.25)
+    assert not share.over(0.0)
+    share.spent(0.05, now=1.0)  # 50 ms of the last ~250 ms: 0.2
+    assert share.share(1.0) == pytest.approx(0.2) and not share.over(1.0)
+    share.spent(0.02, now=1.0)
+    assert share.over(1.0)  # 0.28
+    assert share.share(1.25) == pytest.approx(0.28 * math.exp(-1))
+    assert not share.over(1.25)
 
 
 def test_a_live_gateway_with_prepare_workers_needs_no_rule_service(tmp_path: Path) -> None:
