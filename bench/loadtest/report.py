@@ -310,7 +310,8 @@ def render_markdown(report: dict) -> str:
               "timed out or failed, that the open breaker held back and that the budget left "
               "no time for (each answered by the in-process rule, `rule_service_unavailable`); "
               "with prepare workers, `ok` from a worker, `busy` (every worker full: the "
-              "gateway's loop prepared it, no fallback reason), and `timeout`, `error` and "
+              "gateway's loop prepared it, no fallback reason), `queued` (past the loop's "
+              "share of preparing, a worker answered it late), and `timeout`, `error` and "
               "`no_time` (the loop's fallback, `rule_service_unavailable`).", "",
               "| streams | rule-service calls by outcome |", "|---|---|"]
     for run in report["runs"]:
