@@ -24,7 +24,7 @@ from gateway.config import GatewaySettings
 from gateway.decision_log import DecisionLog, read_log
 from gateway.prepare import Prepared, budget_hint, input_digest, prepare
 from gateway.prepare_workers import LoopShare, PrepareWorkers, WorkerGone, WorkersBusy
-from gateway.service import DecideService
+from gateway.service import Decided, DecideService
 from proto import Action, DecideRequest, DecideResponse, FallbackReason, Limits
 from services.common.http import ServiceError
 from services.rule_aeb import assess
@@ -334,30 +334,38 @@ def test_a_short_budget_leaves_no_time_for_a_worker_and_the_loop_decides(
     run(main)
 
 
+async def two_at_once(tmp_path: Path, settings: GatewaySettings
+                      ) -> tuple[DecideService, Decided, Decided]:
+    """Bodies "a" and "b" at the same time, to a service with one worker that holds one."""
+    workers = PrepareWorkers(1, limits=LIMITS, digest=True, max_held=1)
+    svc = DecideService(settings, rule=FakeRule(), local_rule=LocalRuleClient(), mllm=None,
+                        log=DecisionLog(tmp_path / "d.jsonl"), prepare_workers=workers)
+    await svc.warm_up(DecideRequest.model_validate_json(body("x", 0.0)).scene)
+    first, second = await asyncio.gather(svc.decide_body(body("a", 1.0, ahead_m=12.0)),
+                                         svc.decide_body(body("b", 1.0, ahead_m=12.0)))
+    await svc.aclose()
+    assert first is not None and second is not None
+    assert {first.response.fallback_reason, second.response.fallback_reason} == {None}
+    return svc, first, second
+
+
+def in_process_by_stream(tmp_path: Path) -> dict[str, bool]:
+    return {r["stream_id"]: r["rule"]["in_process"] for r in read_log(tmp_path / "d.jsonl")}
+
+
 def test_with_every_worker_busy_the_loop_shares_the_work(tmp_path: Path) -> None:
     """One worker holding one body: a second body at the same time is prepared by the loop
     itself, the same decision, no fallback reason, nothing queued behind the worker."""
     async def main() -> None:
-        workers = PrepareWorkers(1, limits=LIMITS, digest=True, max_held=1)
-        svc = DecideService(GatewaySettings(log_path=None),
-                            rule=FakeRule(),
-                            local_rule=LocalRuleClient(), mllm=None,
-                            log=DecisionLog(tmp_path / "d.jsonl"), prepare_workers=workers)
-        await svc.warm_up(DecideRequest.model_validate_json(body("x", 0.0)).scene)
-        first, second = await asyncio.gather(svc.decide_body(body("a", 1.0, ahead_m=12.0)),
-                                             svc.decide_body(body("b", 1.0, ahead_m=12.0)))
-        await svc.aclose()
-        assert first is not None and second is not None
+        svc, first, second = await two_at_once(tmp_path, GatewaySettings(log_path=None))
+
         def decision(response: DecideResponse) -> DecideResponse:  # without its timings
             return response.model_copy(update={
                 "rule": response.rule.model_copy(update={"compute_ms": 0.0}),
                 "timings_ms": None})
 
         assert decision(first.response) == decision(second.response)
-        assert {first.response.fallback_reason, second.response.fallback_reason} == {None}
-        by_stream = {r["stream_id"]: r["rule"]["in_process"]
-                     for r in read_log(tmp_path / "d.jsonl")}
-        assert by_stream == {"a": False, "b": True}
+        assert in_process_by_stream(tmp_path) == {"a": False, "b": True}
         metrics = svc.metrics.registry.get_sample_value
         assert metrics("dual_aeb_gateway_rule_calls_total", {"outcome": "busy"}) == 1
     run(main)
@@ -368,19 +376,9 @@ def test_past_its_share_the_loop_leaves_a_busy_body_queued_at_a_worker(
     """With the loop's share of preparing spent (here: none allowed), the body no worker had
     room for waits behind the worker's instead of being prepared in the loop."""
     async def main() -> None:
-        workers = PrepareWorkers(1, limits=LIMITS, digest=True, max_held=1)
-        svc = DecideService(GatewaySettings(log_path=None, loop_prepare_share=0.0),
-                            rule=FakeRule(), local_rule=LocalRuleClient(), mllm=None,
-                            log=DecisionLog(tmp_path / "d.jsonl"), prepare_workers=workers)
-        await svc.warm_up(DecideRequest.model_validate_json(body("x", 0.0)).scene)
-        first, second = await asyncio.gather(svc.decide_body(body("a", 1.0, ahead_m=12.0)),
-                                             svc.decide_body(body("b", 1.0, ahead_m=12.0)))
-        await svc.aclose()
-        assert first is not None and second is not None
-        assert {first.response.fallback_reason, second.response.fallback_reason} == {None}
-        by_stream = {r["stream_id"]: r["rule"]["in_process"]
-                     for r in read_log(tmp_path / "d.jsonl")}
-        assert by_stream == {"a": False, "b": False}
+        svc, _, _ = await two_at_once(tmp_path, GatewaySettings(log_path=None,
+                                                                loop_prepare_share=0.0))
+        assert in_process_by_stream(tmp_path) == {"a": False, "b": False}
         metrics = svc.metrics.registry.get_sample_value
         assert metrics("dual_aeb_gateway_rule_calls_total", {"outcome": "queued"}) == 1
         assert metrics("dual_aeb_gateway_rule_calls_total", {"outcome": "busy"}) is None
