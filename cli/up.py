@@ -62,8 +62,8 @@ from services.rule_aeb.config import RuleConfig
 
 __all__ = ["CURL_BODY", "MLLM_NICE", "RESTART_INITIAL_S", "RESTART_MAX_S", "RESTART_RESET_S",
            "UNTRAINED_MLLM_FLOOR_S", "Backoff", "ChildSpec", "StartFailed", "Supervisor",
-           "add_arguments", "child_setup", "describe_exit", "niceness", "run",
-           "set_autogroup", "spawn", "untrained_floor_flags"]
+           "add_arguments", "child_setup", "describe_exit", "mllm_cpu_idle_flags", "niceness",
+           "run", "set_autogroup", "spawn", "untrained_floor_flags"]
 
 PLAN = [{"t": 0.5 * i, "x": 5.0 * i, "y": 0.0} for i in range(1, 7)]
 CURL_BODY = {"stream_id": "car-1", "timestamp": 0.0, "budget_ms": 50, "scene": {
@@ -197,7 +197,7 @@ def _children(args: argparse.Namespace) -> list[tuple[str, str, list[str]]]:
         model = ["--model", str(args.model)] if args.model else []
         out.append(("mllm", mllm_url, [*serve, "mllm", "--host", args.host, "--port",
                                        str(args.mllm_port), *model,
-                                       "--cpu-idle", str(args.mllm_cpu_idle).lower()]))
+                                       *mllm_cpu_idle_flags(args.mllm_cpu_idle)]))
     out.append(("gateway", url % args.gateway_port,
                 [*serve, "gateway", "--host", args.host, "--port", str(args.gateway_port),
                  "--rule-url", url % args.rule_port, "--mllm-url", mllm_url,
@@ -215,6 +215,11 @@ def _specs(args: argparse.Namespace) -> list[ChildSpec]:
 
 def _untrained_floor(args: argparse.Namespace) -> list[str]:
     return untrained_floor_flags(serves_embedded=not args.no_mllm and args.model is None)
+
+
+def mllm_cpu_idle_flags(idle: bool) -> list[str]:
+    """`dual-aeb serve mllm`'s flag for `--mllm-cpu-idle` (every thread at SCHED_IDLE)."""
+    return ["--cpu-idle", "true" if idle else "false"]
 
 
 def untrained_floor_flags(*, serves_embedded: bool) -> list[str]:

@@ -19,7 +19,13 @@ from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 
-from cli.up import MLLM_NICE, PREPARE_WORKERS, child_setup, untrained_floor_flags
+from cli.up import (
+    MLLM_NICE,
+    PREPARE_WORKERS,
+    child_setup,
+    mllm_cpu_idle_flags,
+    untrained_floor_flags,
+)
 from gateway.replicas import replica_name
 
 __all__ = ["MAX_REPLICAS", "MLLM_KINDS", "Stack", "mllm_service_names", "niceness", "plan_stack",
@@ -97,7 +103,7 @@ def plan_stack(ports: list[int], log_dir: Path, *, mllm: str, replicas: int,
     if mllm != "none":
         for name, port in zip(mllm_service_names(replicas), mllm_ports, strict=True):
             command = [*serve, "mllm", "--host", HOST, "--port", str(port),
-                       "--cpu-idle", str(mllm_cpu_idle).lower()] \
+                       *mllm_cpu_idle_flags(mllm_cpu_idle)] \
                 if mllm == "embedded" else \
                 ["gateway.fakes", "mllm", "--host", HOST, "--port", str(port), "--behaviour",
                  "healthy", "--delay-s", str(fake_delay_s), "--action", "normal"]
