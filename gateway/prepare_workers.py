@@ -45,7 +45,6 @@ import asyncio
 import contextlib
 import gc
 import logging
-import math
 import os
 import pickle
 import signal
@@ -62,8 +61,8 @@ from proto import Limits
 
 from .prepare import Prepared, prepare
 
-__all__ = ["HUNG_S", "LOOP_SHARE_WINDOW_S", "RESTART_DELAY_S", "RESTART_MAX_S", "LoopShare",
-           "PrepareWorkers", "WorkerGone", "WorkersBusy", "main"]
+__all__ = ["HUNG_S", "RESTART_DELAY_S", "RESTART_MAX_S", "PrepareWorkers", "WorkerGone",
+           "WorkersBusy", "main"]
 
 logger = logging.getLogger("dual_aeb.gateway")
 
@@ -72,7 +71,6 @@ RESTART_MAX_S = 30.0  # each start that did not get it ready, up to this
 HUNG_S = 5.0  # [s] a worker that has held a body this long is killed (and restarted)
 START_TIMEOUT_S = 60.0  # [s] for a new worker to import and answer its first body
 COST_SMOOTHING = 0.2  # weight of the newest body in a worker's running mean time per body
-LOOP_SHARE_WINDOW_S = 0.25  # [s] about how far back LoopShare looks
 MAX_HELD = 16  # bodies a worker holds at most (about 40 ms of work); past it the loop prepares
 _HEAD = struct.Struct("!I")  # an answer's length
 _REQUEST = struct.Struct("!Id")  # a body's length, and when it expires (time.monotonic)
@@ -97,8 +95,8 @@ class _Worker:
         self._proc: subprocess.Popen[bytes] | None = None
         self._writer: asyncio.StreamWriter | None = None
         self.reader: asyncio.Task[None] | None = None
-        self._pending: deque[asyncio.Future[Any]] = deque()
-        self._sent_at: deque[float] = deque()  # time.monotonic() each pending body was sent
+        # each body it holds: the future of its answer, and when it was sent (time.monotonic)
+        self._pending: deque[tuple[asyncio.Future[Any], float]] = deque()
         self.ready = False  # answered a body well since it was started (its warm-up body)
         self.cost_s = 0.0  # [s] running mean of its time per body (wall clock, its own)
 
@@ -108,7 +106,7 @@ class _Worker:
 
     def held_s(self, now: float) -> float:
         """[s] the oldest body it holds has waited for its answer (0 when it holds none)."""
-        return now - self._sent_at[0] if self._sent_at else 0.0
+        return now - self._pending[0][1] if self._pending else 0.0
 
     def expected_s(self) -> float:
         """[s] until it would answer one more body: those it holds, then that one."""
@@ -154,8 +152,7 @@ class _Worker:
         now = time.monotonic()
         expiry = now + timeout_s - (self.cost_s if self._pending else 0.0)
         future: asyncio.Future[Any] = asyncio.get_running_loop().create_future()
-        self._pending.append(future)
-        self._sent_at.append(now)
+        self._pending.append((future, now))
         self._writer.write(_REQUEST.pack(len(body), expiry) + body)
         return future
 
@@ -164,8 +161,7 @@ class _Worker:
             while True:
                 size, = _HEAD.unpack(await reader.readexactly(_HEAD.size))
                 kind, value, busy_s = pickle.loads(await reader.readexactly(size))
-                future = self._pending.popleft()
-                self._sent_at.popleft()
+                future, _ = self._pending.popleft()
                 if kind in ("ok", "invalid"):  # (a body it skipped or failed on says nothing)
                     self.cost_s = busy_s if not self.ready \
                         else self.cost_s + COST_SMOOTHING * (busy_s - self.cost_s)
@@ -181,9 +177,8 @@ class _Worker:
         self.ready = False
         if self._writer is not None:
             self._writer.close()
-        self._sent_at.clear()
         while self._pending:
-            future = self._pending.popleft()
+            future, _ = self._pending.popleft()
             if not future.done():
                 future.set_exception(WorkerGone(f"prepare worker {self.index} exited"))
         self._reap(wait_s=0.0, kill=False)  # (one that closed its end exits by itself)
@@ -217,28 +212,6 @@ class _Worker:
         if self.reader is not None:
             await asyncio.gather(self.reader, return_exceptions=True)
         await asyncio.to_thread(self._reap, wait_s=2.0, kill=True)
-
-
-class LoopShare:
-    """The share of its time the event loop has spent preparing bodies itself, over about the
-    last `window_s` (time decays it exponentially): `spent(seconds, now)`, then `over(now)`.
-    Pure: the caller gives the times (its clock)."""
-
-    def __init__(self, limit: float, *, window_s: float = LOOP_SHARE_WINDOW_S) -> None:
-        self.limit, self._window_s = limit, window_s
-        self._busy_s, self._at = 0.0, 0.0  # decayed seconds preparing, as of `_at`
-
-    def _decayed(self, now: float) -> float:
-        return self._busy_s * math.exp(-max(0.0, now - self._at) / self._window_s)
-
-    def spent(self, seconds: float, now: float) -> None:
-        self._busy_s, self._at = self._decayed(now) + seconds, now
-
-    def share(self, now: float) -> float:
-        return self._decayed(now) / self._window_s
-
-    def over(self, now: float) -> bool:
-        return self.share(now) >= self.limit
 
 
 class PrepareWorkers:

@@ -72,9 +72,10 @@ from .clients import LocalRuleClient, MllmClient, RuleClient, UpstreamError
 from .config import GatewaySettings
 from .decision_log import DecisionLog
 from .latency import LatencyEstimate, expected_in
+from .loop_share import LoopShare
 from .metrics import GatewayMetrics
 from .prepare import Prepared, RequestHead, budget_hint, input_digest, prepare
-from .prepare_workers import LoopShare, PrepareWorkers, WorkerGone, WorkersBusy
+from .prepare_workers import PrepareWorkers, WorkerGone, WorkersBusy
 from .replicas import Replica, ReplicaSet, replica_name
 from .streams import CachedVerdict, StreamState, StreamTable
 

@@ -22,8 +22,9 @@ from gateway import prepare_workers
 from gateway.clients import LocalRuleClient
 from gateway.config import GatewaySettings
 from gateway.decision_log import DecisionLog, read_log
+from gateway.loop_share import LoopShare
 from gateway.prepare import Prepared, budget_hint, input_digest, prepare
-from gateway.prepare_workers import LoopShare, PrepareWorkers, WorkerGone, WorkersBusy
+from gateway.prepare_workers import PrepareWorkers, WorkerGone, WorkersBusy
 from gateway.service import Decided, DecideService
 from proto import Action, DecideRequest, DecideResponse, FallbackReason, Limits
 from services.common.http import ServiceError
