@@ -21,6 +21,7 @@ so that size caps and list caps apply before any work is done.
 from __future__ import annotations
 
 import json
+import operator
 import os
 from collections.abc import Callable
 from typing import Any, TypeVar
@@ -75,34 +76,36 @@ def check_content_type(content_type: str | None) -> None:
                                    f"{content_type or 'none'!r}")
 
 
-class _DuplicateKey(ValueError):
-    def __init__(self, key: str) -> None:
-        super().__init__(key)
-        self.key = key
-
-
-def _unique_pairs(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for key, value in pairs:
-        if key in out:
-            raise _DuplicateKey(key)
-        out[key] = value
-    return out
+def _repeated(pairs: list[tuple[str, Any]]) -> str:
+    """The first key of one JSON object's `pairs` that an earlier pair already gave."""
+    seen: set[str] = set()
+    for key, _ in pairs:
+        if key in seen:
+            return key
+        seen.add(key)
+    raise AssertionError("no key repeats")
 
 
 def reject_duplicate_keys(body: bytes, title: str) -> None:
     """Raise a 422 ValidationError naming the key when a JSON object in `body` repeats one
     (pydantic's parser keeps the last). Bodies that are not JSON pass: the model's own
-    validation names their error."""
+    validation names their error.
+
+    The standard library's parser hands every object's pairs, innermost first, to a list's
+    `append` (no Python call per object; the parsed values are dropped), and an object
+    repeats a key where its pairs make a smaller dict."""
+    objects: list[list[tuple[str, Any]]] = []
     try:
-        json.loads(body, object_pairs_hook=_unique_pairs)
-    except _DuplicateKey as dup:
-        raise ValidationError.from_exception_data(title, [InitErrorDetails(
-            type=PydanticCustomError("duplicate_key", "key {key!r} appears twice in one JSON "
-                                     "object", {"key": dup.key}),
-            loc=(dup.key,), input=dup.key)]) from None
+        json.loads(body, object_pairs_hook=objects.append)
     except (ValueError, RecursionError):
-        pass
+        return
+    if not any(map(operator.ne, map(len, objects), map(len, map(dict, objects)))):
+        return
+    key = next(_repeated(pairs) for pairs in objects if len(pairs) != len(dict(pairs)))
+    raise ValidationError.from_exception_data(title, [InitErrorDetails(
+        type=PydanticCustomError("duplicate_key", "key {key!r} appears twice in one JSON "
+                                 "object", {"key": key}),
+        loc=(key,), input=key)])
 
 
 def _errors(exc: ValidationError | RequestValidationError) -> list[dict[str, Any]]:

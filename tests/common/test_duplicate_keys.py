@@ -1,0 +1,37 @@
+"""A key given twice in one JSON object is refused, naming the key, wherever it sits."""
+
+from __future__ import annotations
+
+import pytest
+from pydantic import ValidationError
+
+from services.common.http import reject_duplicate_keys
+
+
+def _refused(body: bytes) -> str:
+    with pytest.raises(ValidationError) as info:
+        reject_duplicate_keys(body, "Thing")
+    (error,) = info.value.errors()
+    assert error["type"] == "duplicate_key"
+    return error["loc"][0]
+
+
+def test_a_repeated_key_is_named_at_any_depth() -> None:
+    assert _refused(b'{"a": 1, "a": 2}') == "a"
+    assert _refused(b'{"ego": {"x": 1, "y": 2, "x": 3}, "z": 0}') == "x"
+    assert _refused(b'{"agents": [{"id": "a"}, {"id": "b", "speed": 1, "speed": 1}]}') == "speed"
+    assert _refused('{"\\u0061": 1, "a": 2}'.encode()) == "a"  # one key, however spelled
+
+
+def test_the_first_repeat_in_parse_order_is_named() -> None:
+    # objects close innermost first: the inner object's repeat is met before the outer one's
+    assert _refused(b'{"k": 1, "inner": {"j": 1, "j": 2}, "k": 2}') == "j"
+    assert _refused(b'{"p": {"m": 1, "m": 2}, "q": {"n": 1, "n": 2}}') == "m"
+    assert _refused(b'{"a": 1, "b": 2, "b": 3, "a": 4}') == "b"
+
+
+@pytest.mark.parametrize("body", [b'{"a": 1, "b": {"a": 2}, "c": [{"a": 3}, {"a": 4}]}',
+                                  b"[1, 2, 3]", b'"just a string"', b"{}", b"not json",
+                                  b'{"a": 1', b"[" * 100_000])
+def test_what_repeats_no_key_passes(body: bytes) -> None:
+    reject_duplicate_keys(body, "Thing")  # a body that is not JSON is the model's to refuse
