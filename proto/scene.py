@@ -163,8 +163,8 @@ class Scene(StrictModel):
         check_cap(value, info, "max_polygons")
         for i, ring in enumerate(value):
             check_cap(ring, info, "max_polygon_vertices")
-            polygon = shapely.Polygon(ring)
-            if not shapely.is_valid(polygon) or polygon.area <= 0.0:
+            polygon = shapely.polygons(ring)
+            if not shapely.is_valid(polygon) or shapely.area(polygon) <= 0.0:
                 raise ValueError(f"polygon {i} is not a simple ring with an area: "
                                  f"{shapely.is_valid_reason(polygon)}")
         return value
