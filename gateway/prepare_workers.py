@@ -10,6 +10,9 @@ loop only moves bytes.
     workers = PrepareWorkers(2, limits=settings.limits, digest=True)
     await workers.start(warm_up_body)            # spawned, each answered one body
     prepared = await workers.prepare(body, timeout_s=0.02)   # None: invalid body
+    sent = workers.send(body, timeout_s=0.02)   # or: its answer awaited, again if need be
+    prepared = await sent.answer(0.02)           # TimeoutError: it may still come
+    sent.drop()
     await workers.aclose()
 
 Each worker is `python -m gateway.prepare_workers` on one end of a socketpair (inheriting the
@@ -61,8 +64,8 @@ from proto import Limits
 
 from .prepare import Prepared, prepare
 
-__all__ = ["HUNG_S", "RESTART_DELAY_S", "RESTART_MAX_S", "PrepareWorkers", "WorkerGone",
-           "WorkersBusy", "main"]
+__all__ = ["HUNG_S", "RESTART_DELAY_S", "RESTART_MAX_S", "Expired", "PrepareWorkers", "Sent",
+           "WorkerGone", "WorkersBusy", "main"]
 
 logger = logging.getLogger("dual_aeb.gateway")
 
@@ -86,6 +89,44 @@ class WorkersBusy(Exception):
     time given."""
 
 
+class Expired(TimeoutError):
+    """The worker reached the body after the time it was given and skipped it."""
+
+
+class Sent:
+    """A body at a worker: its answer, awaited as long as its caller chooses (`answer`, again
+    after a TimeoutError), then dropped (`drop`: an answer that comes later is discarded)."""
+
+    def __init__(self, worker: int, future: asyncio.Future[Any]) -> None:
+        self.worker = worker
+        self._future = future
+
+    @property
+    def pending(self) -> bool:
+        """No answer yet: the worker may still prepare it."""
+        return not self._future.done()
+
+    async def answer(self, timeout_s: float) -> Prepared | None:
+        """The body's `Prepared` (None: it does not validate), waited for at most
+        `timeout_s`. Raises TimeoutError (no answer yet: it may still come), `Expired` and
+        `WorkerGone` (the worker exited, or failed on the body)."""
+        if not self._future.done():
+            await asyncio.wait((self._future,), timeout=max(0.0, timeout_s))
+        if not self._future.done():
+            raise TimeoutError(f"prepare worker {self.worker} did not answer in time")
+        kind, value = self._future.result()
+        if kind == "ok":
+            return value
+        if kind == "invalid":
+            return None
+        if kind == "expired":  # it reached the body as the wait was ending
+            raise Expired(f"prepare worker {self.worker} reached the body too late")
+        raise WorkerGone(f"prepare worker {self.worker} failed on a body: {value}")
+
+    def drop(self) -> None:
+        self._future.cancel()
+
+
 class _Worker:
     """One worker process and the loop's end of its socketpair."""
 
@@ -99,6 +140,7 @@ class _Worker:
         self._pending: deque[tuple[asyncio.Future[Any], float]] = deque()
         self.ready = False  # answered a body well since it was started (its warm-up body)
         self.cost_s = 0.0  # [s] running mean of its time per body (wall clock, its own)
+        self.answered = 0  # bodies it answered, over its restarts (skipped ones included)
 
     @property
     def outstanding(self) -> int:
@@ -162,6 +204,7 @@ class _Worker:
                 size, = _HEAD.unpack(await reader.readexactly(_HEAD.size))
                 kind, value, busy_s = pickle.loads(await reader.readexactly(size))
                 future, _ = self._pending.popleft()
+                self.answered += 1
                 if kind in ("ok", "invalid"):  # (a body it skipped or failed on says nothing)
                     self.cost_s = busy_s if not self.ready \
                         else self.cost_s + COST_SMOOTHING * (busy_s - self.cost_s)
@@ -243,6 +286,11 @@ class PrepareWorkers:
         return sum(w.running and w.ready for w in self._workers)
 
     @property
+    def answered(self) -> int:
+        """Bodies the workers answered (warm-up bodies and skipped ones included)."""
+        return sum(w.answered for w in self._workers)
+
+    @property
     def pids(self) -> list[int | None]:
         return [w.pid for w in self._workers]
 
@@ -293,14 +341,12 @@ class PrepareWorkers:
             await self._start(worker)
             delay = RESTART_DELAY_S if worker.ready else min(2 * delay, RESTART_MAX_S)
 
-    async def prepare(self, body: bytes, *, timeout_s: float,
-                      queue: bool = False) -> Prepared | None:
-        """The body's `Prepared`, or None when it does not validate, from the worker that
-        would answer first (by the bodies it holds and its mean time per body). Raises
-        `WorkerGone` (no worker running, or it exited or failed), `WorkersBusy` (each holds
-        `max_held` bodies, or none is idle and none would answer within `timeout_s`: nothing
-        sent; with `queue`, never: the body waits behind the others) and TimeoutError (none
-        did)."""
+    def send(self, body: bytes, *, timeout_s: float, queue: bool = False) -> Sent:
+        """`body` sent to the worker that would answer first (by the bodies it holds and its
+        mean time per body), to be answered within `timeout_s`. Raises `WorkerGone` (no
+        worker running) or `WorkersBusy` (each holds `max_held` bodies, or none is idle and
+        none would answer within `timeout_s`: nothing sent; with `queue`, never: the body
+        waits behind the others)."""
         live = [w for w in self._workers if w.running and w.ready]
         if not live:
             raise WorkerGone("no prepare worker is running")
@@ -312,15 +358,18 @@ class PrepareWorkers:
         if not queue and worker.outstanding and worker.expected_s() > timeout_s:
             raise WorkersBusy(f"the quickest prepare worker would answer in "
                               f"{worker.expected_s() * 1e3:.1f} ms")
-        async with asyncio.timeout(timeout_s):  # (a late answer is dropped on arrival)
-            kind, value = await worker.submit(body, timeout_s=timeout_s)
-        if kind == "ok":
-            return value
-        if kind == "invalid":
-            return None
-        if kind == "expired":  # it reached the body as this wait was ending
-            raise TimeoutError(f"prepare worker {worker.index} reached the body too late")
-        raise WorkerGone(f"prepare worker {worker.index} failed on a body: {value}")
+        return Sent(worker.index, worker.submit(body, timeout_s=timeout_s))
+
+    async def prepare(self, body: bytes, *, timeout_s: float,
+                      queue: bool = False) -> Prepared | None:
+        """The body's `Prepared`, or None when it does not validate: `send`, then its
+        answer within `timeout_s` (a later answer is dropped on arrival). Raises as `send`
+        and `Sent.answer` do."""
+        sent = self.send(body, timeout_s=timeout_s, queue=queue)
+        try:
+            return await sent.answer(timeout_s)
+        finally:
+            sent.drop()
 
     async def aclose(self) -> None:
         self._closing = True

@@ -75,7 +75,7 @@ from .latency import LatencyEstimate, expected_in
 from .loop_share import LoopShare
 from .metrics import GatewayMetrics
 from .prepare import Prepared, RequestHead, budget_hint, input_digest, prepare
-from .prepare_workers import PrepareWorkers, WorkerGone, WorkersBusy
+from .prepare_workers import Expired, PrepareWorkers, Sent, WorkerGone, WorkersBusy
 from .replicas import Replica, ReplicaSet, replica_name
 from .streams import CachedVerdict, StreamState, StreamTable
 
@@ -287,7 +287,8 @@ class DecideService:
         a fallback (`rule_service_unavailable`). Except when this loop has spent
         `loop_prepare_share` of its recent time preparing: then a body that was busy or timed
         out waits at the quickest worker, behind what it holds, up to `LATE_WAIT_S`
-        (`queued`: late, but this loop stays free for every other answer)."""
+        (`queued`: late, but this loop stays free for every other answer); one that timed out
+        keeps its place at its worker unless the worker has skipped it."""
         workers = self._workers
         assert workers is not None, "decide_body needs prepare workers"
         t0 = self._clock() if received_at is None else received_at
@@ -295,13 +296,19 @@ class DecideService:
         t = self._clock()
         timeout = ((t0 - t) * 1e3 + budget_hint(body, s.budget_ms) - s.margin_ms
                    - s.local_rule_reserve_ms) / 1e3 - workers.cost_s()
-        outcome = "no_time"
-        if timeout > 0:
-            outcome, prepared = await self._from_workers(body, timeout, queue=False)
-        if outcome in ("busy", "timeout") and self._loop_share.over(self._clock()):
-            # this loop has prepared its share: the body waits at a worker, late
-            outcome, prepared = await self._from_workers(body, LATE_WAIT_S, queue=True)
-            outcome = "queued" if outcome == "ok" else outcome
+        outcome, prepared, sent = "no_time", None, None
+        try:
+            if timeout > 0:
+                outcome, prepared, sent = await self._from_workers(body, timeout)
+            if outcome in ("busy", "timeout") and self._loop_share.over(self._clock()):
+                # this loop has prepared its share: the body waits at a worker, late (the
+                # copy a worker holds, if it still may answer it, else a new one)
+                outcome, prepared, sent = await self._from_workers(
+                    body, LATE_WAIT_S, queue=True, sent=sent if outcome == "timeout" else None)
+                outcome = "queued" if outcome == "ok" else outcome
+        finally:
+            if sent is not None:
+                sent.drop()
         if outcome not in ("ok", "queued"):  # this loop prepares it
             started = self._clock()
             prepared = prepare(body, limits=s.limits, assess=self._local.assess_now,
@@ -318,18 +325,32 @@ class DecideService:
                                   prepared.digest, t0, client_request_id, client,
                                   in_process=outcome not in ("ok", "queued"))
 
-    async def _from_workers(self, body: bytes, timeout_s: float, *,
-                            queue: bool) -> tuple[str, Prepared | None]:
-        """(outcome, prepared) of `PrepareWorkers.prepare`: ok, error, busy or timeout."""
-        assert self._workers is not None
+    async def _from_workers(self, body: bytes, timeout_s: float, *, queue: bool = False,
+                            sent: Sent | None = None
+                            ) -> tuple[str, Prepared | None, Sent | None]:
+        """(outcome, prepared, the body's copy at a worker if it timed out there) of a wait of
+        `timeout_s` for a worker's answer: ok, error, busy or timeout. `sent`: a copy sent
+        before, waited for again; if its worker skipped it meanwhile, a new one is sent (with
+        `queue`: behind whatever the workers hold)."""
+        workers = self._workers
+        assert workers is not None
+        until = self._clock() + timeout_s
         try:
-            return "ok", await self._workers.prepare(body, timeout_s=timeout_s, queue=queue)
+            if sent is not None and sent.pending:
+                try:
+                    return "ok", await sent.answer(timeout_s), None
+                except Expired:
+                    timeout_s = until - self._clock()
+            sent = workers.send(body, timeout_s=timeout_s, queue=queue)
+            return "ok", await sent.answer(timeout_s), None
         except WorkerGone:
-            return "error", None
+            return "error", None, None
         except WorkersBusy:
-            return "busy", None
+            return "busy", None, None
+        except Expired:
+            return "timeout", None, None
         except TimeoutError:
-            return "timeout", None
+            return "timeout", None, sent
 
     def _deadline(self, request: RequestHead, t0: float) -> float:
         return t0 + (self._budget_ms(request) - self.settings.margin_ms) / 1e3

@@ -386,6 +386,49 @@ def test_past_its_share_the_loop_leaves_a_busy_body_queued_at_a_worker(
     run(main)
 
 
+def test_a_body_that_timed_out_at_a_worker_is_waited_for_there_not_sent_again() -> None:
+    async def main() -> None:
+        async with started(1) as workers:
+            sent = workers.send(crowded_body("slow", 1.0), timeout_s=30.0)
+            with pytest.raises(TimeoutError):
+                await sent.answer(0.001)  # tens of ms of work: not yet
+            assert sent.pending
+            prepared = await sent.answer(30.0)  # the same copy, answered
+            assert prepared is not None and prepared.stream_id == "slow"
+            assert workers.answered == 2  # its warm-up body and this one
+            # a copy dropped while it waits is discarded on arrival
+            dropped = workers.send(crowded_body("dropped", 1.0), timeout_s=30.0)
+            dropped.drop()
+            assert not dropped.pending
+            assert await workers.prepare(body("next", 1.0), timeout_s=30.0) is not None
+            assert workers.answered == 4
+    run(main)
+
+
+def test_past_its_share_a_body_that_timed_out_at_a_worker_is_answered_from_there(
+        tmp_path: Path) -> None:
+    """Its wait (a 15 ms budget: 5 ms) ends before the worker is done with it; with the loop's
+    share spent, the loop waits for that worker's answer instead of sending the body again or
+    preparing it itself."""
+    async def main() -> None:
+        workers = PrepareWorkers(1, limits=LIMITS, digest=True)
+        svc = DecideService(GatewaySettings(log_path=None, loop_prepare_share=0.0),
+                            rule=FakeRule(), local_rule=LocalRuleClient(), mllm=None,
+                            log=DecisionLog(tmp_path / "d.jsonl"), prepare_workers=workers)
+        await svc.warm_up(DecideRequest.model_validate_json(body("x", 0.0)).scene)
+        raw = json.loads(crowded_body("slow", 1.0))
+        raw["budget_ms"] = 15.0
+        decided = await svc.decide_body(json.dumps(raw).encode())
+        answered = workers.answered
+        await svc.aclose()
+        assert decided is not None and decided.response.fallback_reason is None
+        assert answered == 2  # the warm-up body and this one, once
+        assert in_process_by_stream(tmp_path) == {"slow": False}
+        metrics = svc.metrics.registry.get_sample_value
+        assert metrics("dual_aeb_gateway_rule_calls_total", {"outcome": "queued"}) == 1
+    run(main)
+
+
 def test_the_loops_share_of_preparing_decays_with_time() -> None:
     share = LoopShare(0.25, window_s=0.25)
     assert not share.over(0.0)
