@@ -276,6 +276,7 @@ def _run_count(n: int, args: argparse.Namespace, urls: dict, pids: dict, scenery
     import asyncio
 
     from .client import Load, drive
+    from .hoststat import host_summary
     from .report import mllm_replicas
     from .scenes import CYCLE_S
     from .schedule import make_streams, send_times
@@ -295,7 +296,7 @@ def _run_count(n: int, args: argparse.Namespace, urls: dict, pids: dict, scenery
     targets.append(Target("loadtest", None, os.getpid(), children=False))
     progress = _Progress(not args.no_progress, load.requests, f"{n} streams", "req")
 
-    async def main() -> tuple[dict, dict]:
+    async def main() -> tuple[dict, dict, list]:
         loop = asyncio.get_running_loop()
         watcher = Watcher(targets, args.scrape_s)
         start = loop.time() + 0.05
@@ -308,10 +309,10 @@ def _run_count(n: int, args: argparse.Namespace, urls: dict, pids: dict, scenery
             client = await sending
         finally:
             services = await watcher.stop()
-        return client, services
+        return client, services, watcher.host
 
     try:
-        client, services = _event_loop(main)
+        client, services, host = _event_loop(main)
     finally:
         all_ = stats.kinds["all"]
         progress.close(late=all_.late, errors=sum(all_.errors.values()))
@@ -322,7 +323,8 @@ def _run_count(n: int, args: argparse.Namespace, urls: dict, pids: dict, scenery
                          "warmup": int(sum((t < args.warmup_s).sum() for t in load.times))},
             "stream_ids": f"lt-{run_id}-0 .. lt-{run_id}-{n - 1}", "client": client,
             "kinds": stats.summary(), "warmup": warmup.summary()["all"],
-            "services": services, "mllm_replicas": mllm_replicas(services, replicas)}
+            "services": services, "mllm_replicas": mllm_replicas(services, replicas),
+            "host": host_summary(host, stats.late_at)}
 
 
 def _event_loop(main):
@@ -465,6 +467,7 @@ def run(args: argparse.Namespace) -> int:
             else:
                 urls, target = _external(args)
                 pids = {name: _local_pid(url) for name, url in urls.items() if url}
+            target["gateway_local"] = pids.get("gateway") is not None  # shares our CPU
             profile = None
             if args.mllm_profile:
                 p = PROFILES[args.mllm_profile]

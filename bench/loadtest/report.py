@@ -251,6 +251,33 @@ def _warmup(run: dict) -> str:
             f"{sum(w['errors'].values())}")
 
 
+def _pct(share: float | None) -> str:
+    return "-" if share is None else f"{share * 100:.1f}"
+
+
+def _host_table(report: dict) -> list[str]:
+    """The machine's CPU (`hoststat`) per count, and where the late answers fell."""
+    runs = [run for run in report["runs"] if run.get("host")]
+    if not runs:
+        return []
+    where = "the gateway's" if report["target"].get("gateway_local", True) else \
+        "the load test's, not the gateway's"
+    lines = ["", f"## The machine's CPU ({where}: /proc/stat, between scrapes)", "",
+             "Steal: the share of vCPU time the hypervisor took while this machine had work "
+             "(none on bare metal). Late answers are placed by their intended send time.", "",
+             "| streams | busy cores | steal % | steal % max (interval) | late | late in "
+             "intervals with steal | intervals with late answers | steal % there | steal % "
+             "elsewhere |", "|---|---|---|---|---|---|---|---|---|"]
+    for run in runs:
+        h = run["host"]
+        lines.append(f"| {run['streams']} | {_num(h['busy_cores'])} | {_pct(h['steal_share'])} | "
+                     f"{_pct(h['steal_share_max'])} | {h['late']} | "
+                     f"{h['late_in_stolen_intervals']} | {h['late_intervals']} of "
+                     f"{h['intervals']} | {_pct(h['steal_share_late_intervals'])} | "
+                     f"{_pct(h['steal_share_other_intervals'])} |")
+    return lines
+
+
 def render_markdown(report: dict) -> str:
     cfg, machine = report["config"], report["machine"]
     budget = cfg["budget_ms"]
@@ -332,6 +359,7 @@ def render_markdown(report: dict) -> str:
             lines.append(f"| {run['streams']} | MLLM replicas together ({total['replicas']}) | "
                          f"{_num(p['cpu_cores'])} | {_num(p['cpu_s'])} | "
                          f"{_num(p['rss_mb_max'])} (sum of maxima) | sum |")
+    lines += _host_table(report)
     lags = [(run["streams"], run["kinds"]["all"]["send_lag_ms"]) for run in report["runs"]]
     lines += ["", "Client send lag (intended to actual send, ms): " + "; ".join(
         f"{n} streams p99 {_ms(lag['p99'])}, max {_ms(lag['max'])}" for n, lag in lags) + "."]

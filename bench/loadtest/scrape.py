@@ -5,7 +5,8 @@ Pure part: `parse` (exposition text to samples, with prometheus_client's parser)
 `counter_deltas`, `histogram_deltas` and `gauge_stats`, which know no metric by name, so
 a gateway that gains new outcome or reason labels is reported as it is. The shell,
 `Watcher`, scrapes every target at the start, every `interval_s` (gauges such as queue
-depth and calls in flight are sampled) and at the end.
+depth and calls in flight are sampled) and at the end, and reads the machine's CPU
+(`hoststat`) each time.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import time
 from collections import defaultdict
 from dataclasses import dataclass, field
 
-from . import procstat
+from . import hoststat, procstat
 
 __all__ = ["Samples", "Target", "Watcher", "counter_deltas", "gauge_stats",
            "histogram_deltas", "parse", "process_summary"]
@@ -150,6 +151,7 @@ class Watcher:
         self._proc: dict[str, list[tuple[float, float, int]]] = defaultdict(list)
         self._task: asyncio.Task | None = None
         self._client = httpx.AsyncClient()
+        self.host: list[hoststat.HostSample] = []  # the machine's CPU, on the loop's clock
 
     async def _scrape(self, target: Target) -> str | None:
         if target.url is None:
@@ -161,6 +163,9 @@ class Watcher:
         return response.text if response.status_code == 200 else None
 
     async def _round(self) -> None:
+        host = hoststat.read(asyncio.get_running_loop().time())  # before the scrapes' waits
+        if host is not None:
+            self.host.append(host)
         texts = await asyncio.gather(*(self._scrape(t) for t in self.targets))
         now = time.monotonic()
         for target, text in zip(self.targets, texts, strict=True):

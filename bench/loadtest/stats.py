@@ -84,12 +84,17 @@ class RunStats:
     def __init__(self, budget_ms: float, kinds: tuple[str, ...]) -> None:
         self.budget_ms = budget_ms
         self.kinds = {kind: KindStats() for kind in (*kinds, "all")}
+        self.late_at: list[float] = []  # the late answers' intended send times, as given
 
     def answer(self, kind: str, latency_s: float, send_lag_s: float, source: str,
-               fallback_reason: str | None, model: str | None) -> None:
-        """A decision that came back, `latency_s` after its intended send time."""
+               fallback_reason: str | None, model: str | None, *,
+               intended: float | None = None) -> None:
+        """A decision that came back, `latency_s` after its intended send time (`intended`,
+        on the client's clock: kept for a late answer, to place it in time)."""
         over = latency_s * 1e3 > self.budget_ms
         late = latency_s * 1e3 > self.budget_ms + LATE_SLACK_MS
+        if late and intended is not None:
+            self.late_at.append(intended)
         for stats in (self.kinds[kind], self.kinds["all"]):
             stats.latency.record(latency_s)
             stats.send_lag.record(send_lag_s)

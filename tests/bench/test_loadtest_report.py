@@ -1,5 +1,6 @@
 """Aggregation (percentiles, budgets, answer counts), the knee of a sweep, the services'
-metrics and processes, and the report that carries them."""
+metrics and processes, the machine's CPU beside the late answers, and the report that
+carries them."""
 
 from __future__ import annotations
 
@@ -11,6 +12,8 @@ import sys
 
 import pytest
 
+from bench.loadtest import hoststat
+from bench.loadtest.hoststat import HostSample, host_summary, parse_cpu_line
 from bench.loadtest.knee import find_knee
 from bench.loadtest.procstat import listening_pid, sample
 from bench.loadtest.report import render_json, render_markdown
@@ -285,3 +288,78 @@ def test_one_replica_keeps_the_table_of_one_mllm() -> None:
     assert "| streams | MLLM batches | mean batch size |" in md and "all (" not in md
     assert "| 3 | 4 | 1.50 | <=1: 4 | 3 / 0.5 |" in md
     assert "replicas" not in md
+
+
+LINE = "cpu  5193701 823610 331145 4790043 27193 0 28430 46466 0 0"
+
+
+def test_the_cpu_line_is_read_by_its_columns() -> None:
+    s = parse_cpu_line(LINE + "\n", at=3.0)
+    assert s == HostSample(3.0, 5193701 + 823610 + 331145 + 0 + 28430, 46466,
+                           5193701 + 823610 + 331145 + 4790043 + 27193 + 0 + 28430 + 46466)
+    for bad in ("cpu0 1 2 3 4 5 6 7 8", "cpu 1 2 3", "intr 1 2 3 4 5 6 7 8"):
+        with pytest.raises(ValueError):
+            parse_cpu_line(bad, at=0.0)
+
+
+def test_this_machine_is_read_where_linux_has_proc_stat() -> None:
+    if not hoststat.PROC_STAT.exists():
+        pytest.skip("no /proc/stat")
+    a = hoststat.read(1.0)
+    assert a is not None and a.at == 1.0 and a.total >= a.busy + a.steal > 0
+
+
+def _samples(steps: list[tuple[int, int, int]], hz: int = 100) -> list[HostSample]:
+    """Samples a second apart: per step (busy, steal, idle) ticks on top of the last."""
+    out, busy, steal, total = [HostSample(10.0, 0, 0, 0)], 0, 0, 0
+    for k, (b, s, i) in enumerate(steps, start=1):
+        busy, steal, total = busy + b, steal + s, total + b + s + i
+        out.append(HostSample(10.0 + k, busy, steal, total))
+    return out
+
+
+def test_late_answers_are_placed_in_their_interval_beside_its_steal() -> None:
+    # 2 CPUs at 100 ticks/s: 200 ticks a second; the third second has 30 % stolen
+    samples = _samples([(100, 0, 100), (120, 0, 80), (80, 60, 60), (100, 0, 100)])
+    late = [12.1, 12.5, 12.9, 13.4, 9.0]  # three in [12, 13), one in [13, 14), one before
+    h = host_summary(samples, late, ticks_per_s=100)
+    assert h is not None
+    assert h["intervals"] == 4 and h["late"] == 5 and h["late_outside"] == 1
+    assert [step["late"] for step in h["timeline"]] == [0, 0, 3, 1]
+    assert [step["steal_share"] for step in h["timeline"]] == [0.0, 0.0, 0.3, 0.0]
+    assert h["timeline"][1]["busy_cores"] == pytest.approx(1.2)
+    assert h["busy_cores"] == pytest.approx(1.0)  # 400 busy ticks over 4 s at 100 ticks/s
+    assert h["steal_share"] == pytest.approx(60 / 800)
+    assert h["steal_share_max"] == pytest.approx(0.3)
+    assert h["late_in_stolen_intervals"] == 3 and h["late_intervals"] == 2
+    assert h["steal_share_late_intervals"] == pytest.approx(60 / 400)
+    assert h["steal_share_other_intervals"] == 0.0
+
+
+def test_no_late_answers_and_too_few_samples() -> None:
+    h = host_summary(_samples([(50, 2, 148), (50, 0, 150)]), [], ticks_per_s=100)
+    assert h is not None and h["late"] == 0 and h["late_intervals"] == 0
+    assert h["steal_share_late_intervals"] is None
+    assert h["steal_share_other_intervals"] == pytest.approx(2 / 400)
+    assert host_summary(_samples([]), [1.0], ticks_per_s=100) is None
+
+
+def test_late_answers_keep_their_intended_send_time() -> None:
+    stats = RunStats(50.0, ("hazard", "clear"))
+    stats.answer("clear", 0.070, 0.0, "rule", None, None, intended=5.0)  # late
+    stats.answer("clear", 0.055, 0.0, "rule", None, None, intended=6.0)  # over budget only
+    stats.answer("clear", 0.090, 0.0, "rule", None, None)  # late, no time given
+    assert stats.late_at == [5.0] and stats.kinds["all"].late == 2
+
+
+def test_the_report_has_the_machines_cpu_where_it_was_read() -> None:
+    report = _report(None, [3, 6])
+    assert "The machine's CPU" not in render_markdown(report)
+    report["runs"][1]["host"] = host_summary(
+        _samples([(100, 0, 100), (80, 60, 60)]), [11.5, 11.6], ticks_per_s=100)
+    report["target"]["gateway_local"] = True
+    md = render_markdown(report)
+    assert "The machine's CPU (the gateway's" in md
+    assert "| 6 | 0.9 | 15.0 | 30.0 | 2 | 2 | 1 of 2 | 30.0 | 0.0 |" in md
+    report["target"]["gateway_local"] = False
+    assert "the load test's, not the gateway's" in render_markdown(report)

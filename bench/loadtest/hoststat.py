@@ -1,0 +1,105 @@
+"""The whole machine's CPU during a run, from Linux's /proc/stat, beside the late answers.
+
+On a virtual machine the hypervisor can take a vCPU away for tens of milliseconds (*steal*
+time, which the guest's own accounting cannot avoid), and a deployment judged on its tail
+must tell such a spell from its own overload. Every `Watcher` round reads the `cpu` line
+(`parse_cpu_line`); `host_summary` turns the samples into busy cores and the steal share per
+interval, and places each late answer (by its intended send time) in its interval, so that
+a report says whether the late answers fell where the machine was being stolen from.
+
+Pure but for `read`. An embedded box (no hypervisor) shows a steal share of 0.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import NamedTuple
+
+__all__ = ["HostSample", "host_summary", "parse_cpu_line", "read"]
+
+PROC_STAT = Path("/proc/stat")
+# the `cpu` line's columns (proc(5)); guest time is already inside user and nice
+_USER, _NICE, _SYSTEM, _IDLE, _IOWAIT, _IRQ, _SOFTIRQ, _STEAL = range(8)
+_BUSY = (_USER, _NICE, _SYSTEM, _IRQ, _SOFTIRQ)
+
+
+class HostSample(NamedTuple):
+    """The machine's cumulative CPU time, all CPUs together, at one instant [clock ticks]."""
+
+    at: float  # [s] on the client loop's clock
+    busy: int  # user, nice, system, irq, softirq
+    steal: int  # taken by the hypervisor while this machine had work
+    total: int  # busy, steal, idle, iowait
+
+
+def parse_cpu_line(line: str, at: float) -> HostSample:
+    """The aggregate `cpu` line of /proc/stat (at least the eight columns up to steal)."""
+    name, *fields = line.split()
+    if name != "cpu" or len(fields) < _STEAL + 1:
+        raise ValueError(f"not /proc/stat's cpu line: {line!r}")
+    ticks = [int(value) for value in fields[:_STEAL + 1]]
+    return HostSample(at, sum(ticks[i] for i in _BUSY), ticks[_STEAL], sum(ticks))
+
+
+def read(at: float) -> HostSample | None:
+    """This machine now, or None where there is no /proc/stat (not Linux)."""
+    try:
+        with PROC_STAT.open() as stat:
+            return parse_cpu_line(stat.readline(), at)
+    except (OSError, ValueError):
+        return None
+
+
+def _share(part: int, whole: int) -> float:
+    return part / whole if whole > 0 else 0.0
+
+
+def host_summary(samples: Sequence[HostSample], late_at: Sequence[float],
+                 ticks_per_s: float | None = None) -> dict | None:
+    """Busy cores and steal share over the run and per interval between samples, and the late
+    answers (`late_at`: their intended send times, on the samples' clock) by interval: how many
+    fell in intervals with any steal, and the steal share of the intervals holding late answers
+    against that of the others. None with fewer than two samples."""
+    if len(samples) < 2:
+        return None
+    hz = ticks_per_s or os.sysconf("SC_CLK_TCK")
+    first, last = samples[0], samples[-1]
+    steps = []
+    late = sorted(late_at)
+    k = 0
+    while k < len(late) and late[k] < first.at:
+        k += 1
+    outside = k
+    for a, b in itertools.pairwise(samples):
+        n_late = 0
+        while k < len(late) and late[k] < b.at:
+            n_late, k = n_late + 1, k + 1
+        total, steal = b.total - a.total, b.steal - a.steal
+        steps.append({"t": round(a.at - first.at, 3), "s": round(b.at - a.at, 3),
+                      "busy_cores": round((b.busy - a.busy) / hz / max(b.at - a.at, 1e-9), 3),
+                      "steal_share": round(_share(steal, total), 4), "late": n_late,
+                      "_steal": steal, "_total": total})
+    outside += len(late) - k
+    with_late = [s for s in steps if s["late"]]
+    without = [s for s in steps if not s["late"]]
+    summary = {
+        "intervals": len(steps),
+        "busy_cores": round((last.busy - first.busy) / hz / max(last.at - first.at, 1e-9), 3),
+        "steal_share": round(_share(last.steal - first.steal, last.total - first.total), 4),
+        "steal_share_max": max(s["steal_share"] for s in steps),
+        "late": len(late), "late_outside": outside,
+        "late_intervals": len(with_late),
+        "late_in_stolen_intervals": sum(s["late"] for s in steps if s["_steal"] > 0),
+        "steal_share_late_intervals": round(_share(sum(s["_steal"] for s in with_late),
+                                                   sum(s["_total"] for s in with_late)), 4)
+        if with_late else None,
+        "steal_share_other_intervals": round(_share(sum(s["_steal"] for s in without),
+                                                    sum(s["_total"] for s in without)), 4)
+        if without else None,
+    }
+    summary["timeline"] = [{key: value for key, value in s.items() if not key.startswith("_")}
+                           for s in steps]
+    return summary
