@@ -12,6 +12,7 @@ Pure but for `read`. An embedded box (no hypervisor) shows a steal share of 0.
 
 from __future__ import annotations
 
+import bisect
 import itertools
 import os
 from collections.abc import Sequence
@@ -57,6 +58,26 @@ def _share(part: int, whole: int) -> float:
     return part / whole if whole > 0 else 0.0
 
 
+class _Interval(NamedTuple):
+    start: float  # [s] from the first sample
+    length: float  # [s]
+    busy_cores: float
+    steal: int  # [ticks]
+    total: int  # [ticks]
+    late: int  # late answers whose intended send time falls in it
+
+    def row(self) -> dict:
+        return {"t": round(self.start, 3), "s": round(self.length, 3),
+                "busy_cores": round(self.busy_cores, 3),
+                "steal_share": round(_share(self.steal, self.total), 4), "late": self.late}
+
+
+def _steal_share(intervals: list[_Interval]) -> float | None:
+    if not intervals:
+        return None
+    return round(_share(sum(i.steal for i in intervals), sum(i.total for i in intervals)), 4)
+
+
 def host_summary(samples: Sequence[HostSample], late_at: Sequence[float],
                  ticks_per_s: float | None = None) -> dict | None:
     """Busy cores and steal share over the run and per interval between samples, and the late
@@ -66,40 +87,28 @@ def host_summary(samples: Sequence[HostSample], late_at: Sequence[float],
     if len(samples) < 2:
         return None
     hz = ticks_per_s or os.sysconf("SC_CLK_TCK")
-    first, last = samples[0], samples[-1]
-    steps = []
     late = sorted(late_at)
-    k = 0
-    while k < len(late) and late[k] < first.at:
-        k += 1
-    outside = k
-    for a, b in itertools.pairwise(samples):
-        n_late = 0
-        while k < len(late) and late[k] < b.at:
-            n_late, k = n_late + 1, k + 1
-        total, steal = b.total - a.total, b.steal - a.steal
-        steps.append({"t": round(a.at - first.at, 3), "s": round(b.at - a.at, 3),
-                      "busy_cores": round((b.busy - a.busy) / hz / max(b.at - a.at, 1e-9), 3),
-                      "steal_share": round(_share(steal, total), 4), "late": n_late,
-                      "_steal": steal, "_total": total})
-    outside += len(late) - k
-    with_late = [s for s in steps if s["late"]]
-    without = [s for s in steps if not s["late"]]
-    summary = {
-        "intervals": len(steps),
+
+    def late_before(t: float) -> int:
+        return bisect.bisect_left(late, t)
+
+    first, last = samples[0], samples[-1]
+    intervals = [_Interval(a.at - first.at, b.at - a.at,
+                           (b.busy - a.busy) / hz / max(b.at - a.at, 1e-9),
+                           b.steal - a.steal, b.total - a.total,
+                           late_before(b.at) - late_before(a.at))
+                 for a, b in itertools.pairwise(samples)]
+    with_late = [i for i in intervals if i.late]
+    return {
+        "intervals": len(intervals),
         "busy_cores": round((last.busy - first.busy) / hz / max(last.at - first.at, 1e-9), 3),
         "steal_share": round(_share(last.steal - first.steal, last.total - first.total), 4),
-        "steal_share_max": max(s["steal_share"] for s in steps),
-        "late": len(late), "late_outside": outside,
+        "steal_share_max": max(round(_share(i.steal, i.total), 4) for i in intervals),
+        "late": len(late),
+        "late_outside": len(late) - (late_before(last.at) - late_before(first.at)),
         "late_intervals": len(with_late),
-        "late_in_stolen_intervals": sum(s["late"] for s in steps if s["_steal"] > 0),
-        "steal_share_late_intervals": round(_share(sum(s["_steal"] for s in with_late),
-                                                   sum(s["_total"] for s in with_late)), 4)
-        if with_late else None,
-        "steal_share_other_intervals": round(_share(sum(s["_steal"] for s in without),
-                                                    sum(s["_total"] for s in without)), 4)
-        if without else None,
+        "late_in_stolen_intervals": sum(i.late for i in intervals if i.steal > 0),
+        "steal_share_late_intervals": _steal_share(with_late),
+        "steal_share_other_intervals": _steal_share([i for i in intervals if not i.late]),
+        "timeline": [i.row() for i in intervals],
     }
-    summary["timeline"] = [{key: value for key, value in s.items() if not key.startswith("_")}
-                           for s in steps]
-    return summary
