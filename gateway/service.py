@@ -651,6 +651,8 @@ class DecideService:
             "source": response.source,
             "fallback_reason": response.fallback_reason,
             "reason": response.reason,
+            "rule_ms": response.timings_ms.rule,
+            "mllm_ms": response.timings_ms.mllm,
             "total_ms": response.timings_ms.total,
         }
 

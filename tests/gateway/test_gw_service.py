@@ -229,10 +229,14 @@ def test_every_decision_is_logged(tmp_path: Path) -> None:
     async def body() -> None:
         log = DecisionLog(tmp_path / "d.jsonl")
         svc = service(mllm=FakeMllm("normal"), log=log)
-        for i in range(5):
-            await svc.decide(request("car", i * 0.1), client_request_id=f"r{i}")
+        answers = [await svc.decide(request("car", i * 0.1), client_request_id=f"r{i}")
+                   for i in range(5)]
         await svc.aclose()
         records = read_log(tmp_path / "d.jsonl")
+        # each with the answer's timings: the rule, the MLLM wait (none: not waited), total
+        assert [(r["rule_ms"], r["mllm_ms"], r["total_ms"]) for r in records] == [
+            (a.timings_ms.rule, a.timings_ms.mllm, a.timings_ms.total) for a in answers]
+        assert all(r["rule_ms"] > 0 and r["total_ms"] >= r["rule_ms"] for r in records)
         assert [r["client_request_id"] for r in records] == [f"r{i}" for i in range(5)]
         assert len({r["request_id"] for r in records}) == 5  # the gateway's own ids
         first = records[0]
