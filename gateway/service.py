@@ -351,6 +351,10 @@ class DecideService:
             return "timeout", None, None
         except TimeoutError:
             return "timeout", None, sent
+        except asyncio.CancelledError:  # (the request is gone: so is its copy's answer)
+            if sent is not None:
+                sent.drop()
+            raise
 
     def _deadline(self, request: RequestHead, t0: float) -> float:
         return t0 + (self._budget_ms(request) - self.settings.margin_ms) / 1e3
