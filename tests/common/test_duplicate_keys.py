@@ -20,7 +20,7 @@ def test_a_repeated_key_is_named_at_any_depth() -> None:
     assert _refused(b'{"a": 1, "a": 2}') == "a"
     assert _refused(b'{"ego": {"x": 1, "y": 2, "x": 3}, "z": 0}') == "x"
     assert _refused(b'{"agents": [{"id": "a"}, {"id": "b", "speed": 1, "speed": 1}]}') == "speed"
-    assert _refused('{"\\u0061": 1, "a": 2}'.encode()) == "a"  # one key, however spelled
+    assert _refused(b'{"\\u0061": 1, "a": 2}') == "a"  # one key, however spelled
 
 
 def test_the_first_repeat_in_parse_order_is_named() -> None:
