@@ -251,6 +251,13 @@ def _warmup(run: dict) -> str:
             f"{sum(w['errors'].values())}")
 
 
+def _per_request(process: dict, requests: int | None) -> float | None:
+    """[ms] a process's CPU over the measured requests."""
+    if not requests or process.get("cpu_s") is None:
+        return None
+    return round(process["cpu_s"] * 1e3 / requests, 3)
+
+
 def _pct(share: float | None) -> str:
     return "-" if share is None else f"{share * 100:.1f}"
 
@@ -345,19 +352,24 @@ def render_markdown(report: dict) -> str:
         lines.append(f"| {run['streams']} | "
                      f"{_counter(run['services'], 'gateway', RULE_CALLS_COUNTER)} |")
     lines += ["", "## Processes (over the run)", "",
-              "| streams | process | CPU cores | CPU s | RSS max MB | read from |",
-              "|---|---|---|---|---|---|"]
+              "CPU ms a request: the process's CPU over the measured requests (what sizing a "
+              "box for more streams scales).", "",
+              "| streams | process | CPU cores | CPU s | CPU ms a request | RSS max MB | read "
+              "from |",
+              "|---|---|---|---|---|---|---|"]
     for run in report["runs"]:
+        measured = run.get("requests", {}).get("measured")
         for name, svc in run["services"].items():
             p = svc["process"]
             lines.append(f"| {run['streams']} | {name} | {_num(p['cpu_cores'])} | "
-                         f"{_num(p['cpu_s'])} | {_num(p['rss_mb_max'])} | "
-                         f"{p['source'] or 'not available'} |")
+                         f"{_num(p['cpu_s'])} | {_num(_per_request(p, measured))} | "
+                         f"{_num(p['rss_mb_max'])} | {p['source'] or 'not available'} |")
         if _several(run):
             total = run["mllm_replicas"]["total"]
             p = total["process"]
             lines.append(f"| {run['streams']} | MLLM replicas together ({total['replicas']}) | "
                          f"{_num(p['cpu_cores'])} | {_num(p['cpu_s'])} | "
+                         f"{_num(_per_request(p, measured))} | "
                          f"{_num(p['rss_mb_max'])} (sum of maxima) | sum |")
     lines += _host_table(report)
     lags = [(run["streams"], run["kinds"]["all"]["send_lag_ms"]) for run in report["runs"]]

@@ -270,7 +270,7 @@ def test_the_markdown_has_a_row_per_replica_and_one_for_all() -> None:
            "timeout 1 | |" in md
     assert "| 3 | mllm-1 (http://b:1) | 6 | 1.00 | <=1: 6 | 1 / 0.5 | 2 / 0.5 | ok 7 | |" in md
     assert "| 3 | all (2) | 10 | 1.20 | <=1: 10 | per replica |" in md
-    assert "| 3 | MLLM replicas together (2) | 0.5 | 2 | 220 (sum of maxima) | sum |" in md
+    assert "| 3 | MLLM replicas together (2) | 0.5 | 2 | n/a | 220 (sum of maxima) | sum |" in md
     assert "| embedded, 2 replicas | 3 x 20 |" in md
 
 
@@ -363,3 +363,11 @@ def test_the_report_has_the_machines_cpu_where_it_was_read() -> None:
     assert "| 6 | 0.9 | 15.0 | 30.0 | 2 | 2 | 1 of 2 | 30.0 | 0.0 |" in md
     report["target"]["gateway_local"] = False
     assert "the load test's, not the gateway's" in render_markdown(report)
+
+
+def test_the_processes_table_gives_each_ones_cpu_a_request() -> None:
+    report = _report(None, [3, 6])
+    report["runs"][1]["requests"] = {"measured": 500, "warmup": 40}  # CPU 1.0 s: 2 ms each
+    md = render_markdown(report)
+    assert "| 6 | gateway | 0.5 | 1 | 2 | 80 | proc |" in md
+    assert "| 3 | gateway | 0.5 | 1 | n/a | 80 | proc |" in md  # no count of requests
