@@ -21,11 +21,12 @@ so that size caps and list caps apply before any work is done.
 from __future__ import annotations
 
 import json
-import operator
 import os
+import re
 from collections.abc import Callable
 from typing import Any, TypeVar
 
+import jiter
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
@@ -76,14 +77,8 @@ def check_content_type(content_type: str | None) -> None:
                                    f"{content_type or 'none'!r}")
 
 
-def _repeated(pairs: list[tuple[str, Any]]) -> str:
-    """The first key of one JSON object's `pairs` that an earlier pair already gave."""
-    seen: set[str] = set()
-    for key, _ in pairs:
-        if key in seen:
-            return key
-        seen.add(key)
-    raise AssertionError("no key repeats")
+# jiter's report of a repeated key: the key as the body spells it, escapes and all
+_DUPLICATE = re.compile(r'Detected duplicate key "(.*)" at line \d+ column \d+\Z', re.DOTALL)
 
 
 def reject_duplicate_keys(body: bytes, title: str) -> None:
@@ -91,21 +86,19 @@ def reject_duplicate_keys(body: bytes, title: str) -> None:
     (pydantic's parser keeps the last). Bodies that are not JSON pass: the model's own
     validation names their error.
 
-    The standard library's parser hands every object's pairs, innermost first, to a list's
-    `append` (no Python call per object; the parsed values are dropped), and an object
-    repeats a key where its pairs make a smaller dict."""
-    objects: list[list[tuple[str, Any]]] = []
+    jiter (the parser pydantic-core uses, as its own package) refuses a repeat while it
+    parses, naming the first one in document order; the values it builds are dropped."""
     try:
-        json.loads(body, object_pairs_hook=objects.append)
-    except (ValueError, RecursionError):
-        return
-    if not any(map(operator.ne, map(len, objects), map(len, map(dict, objects)))):
-        return
-    key = next(_repeated(pairs) for pairs in objects if len(pairs) != len(dict(pairs)))
-    raise ValidationError.from_exception_data(title, [InitErrorDetails(
-        type=PydanticCustomError("duplicate_key", "key {key!r} appears twice in one JSON "
-                                 "object", {"key": key}),
-        loc=(key,), input=key)])
+        jiter.from_json(body, catch_duplicate_keys=True)
+    except ValueError as exc:
+        repeated = _DUPLICATE.match(str(exc))
+        if repeated is None:
+            return  # not JSON, or nested too deep
+        key = json.loads(f'"{repeated.group(1)}"')  # (the escapes resolved)
+        raise ValidationError.from_exception_data(title, [InitErrorDetails(
+            type=PydanticCustomError("duplicate_key", "key {key!r} appears twice in one JSON "
+                                     "object", {"key": key}),
+            loc=(key,), input=key)]) from None
 
 
 def _errors(exc: ValidationError | RequestValidationError) -> list[dict[str, Any]]:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 from pydantic import ValidationError
 
@@ -21,6 +23,14 @@ def test_a_repeated_key_is_named_at_any_depth() -> None:
     assert _refused(b'{"ego": {"x": 1, "y": 2, "x": 3}, "z": 0}') == "x"
     assert _refused(b'{"agents": [{"id": "a"}, {"id": "b", "speed": 1, "speed": 1}]}') == "speed"
     assert _refused(b'{"\\u0061": 1, "a": 2}') == "a"  # one key, however spelled
+    assert _refused(b'{"a": 1, "\\u0061": 2}') == "a"
+
+
+def test_a_key_that_reads_like_the_parsers_message_is_named_whole() -> None:
+    key = 'x" at line 1 column 2'
+    body = json.dumps({"k": 0}).replace('"k"', f'{json.dumps(key)}: 1, {json.dumps(key)}')
+    assert _refused(body.encode()) == key
+    assert _refused(b'{"line\\nbreak": 1, "line\\nbreak": 2}') == "line\nbreak"
 
 
 def test_the_first_repeat_in_parse_order_is_named() -> None:
