@@ -360,12 +360,11 @@ class PrepareWorkers:
                               f"{worker.expected_s() * 1e3:.1f} ms")
         return Sent(worker.index, worker.submit(body, timeout_s=timeout_s))
 
-    async def prepare(self, body: bytes, *, timeout_s: float,
-                      queue: bool = False) -> Prepared | None:
+    async def prepare(self, body: bytes, *, timeout_s: float) -> Prepared | None:
         """The body's `Prepared`, or None when it does not validate: `send`, then its
         answer within `timeout_s` (a later answer is dropped on arrival). Raises as `send`
         and `Sent.answer` do."""
-        sent = self.send(body, timeout_s=timeout_s, queue=queue)
+        sent = self.send(body, timeout_s=timeout_s)
         try:
             return await sent.answer(timeout_s)
         finally:
