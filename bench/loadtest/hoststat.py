@@ -99,16 +99,17 @@ def host_summary(samples: Sequence[HostSample], late_at: Sequence[float],
                            late_before(b.at) - late_before(a.at))
                  for a, b in itertools.pairwise(samples)]
     with_late = [i for i in intervals if i.late]
+    timeline = [i.row() for i in intervals]
     return {
         "intervals": len(intervals),
         "busy_cores": round((last.busy - first.busy) / hz / max(last.at - first.at, 1e-9), 3),
         "steal_share": round(_share(last.steal - first.steal, last.total - first.total), 4),
-        "steal_share_max": max(round(_share(i.steal, i.total), 4) for i in intervals),
+        "steal_share_max": max(row["steal_share"] for row in timeline),
         "late": len(late),
         "late_outside": len(late) - (late_before(last.at) - late_before(first.at)),
         "late_intervals": len(with_late),
         "late_in_stolen_intervals": sum(i.late for i in intervals if i.steal > 0),
         "steal_share_late_intervals": _steal_share(with_late),
         "steal_share_other_intervals": _steal_share([i for i in intervals if not i.late]),
-        "timeline": [i.row() for i in intervals],
+        "timeline": timeline,
     }
