@@ -127,8 +127,9 @@ def create_app(settings: GatewaySettings | None = None, *, rule: RuleClient | No
     @app.post("/v1/decide", response_model=DecideResponse,
               openapi_extra=body_schema(app, DecideRequest),
               responses=error_responses(401, 403, 413, 415, 422, 429, 503,
-                                        s503="the gateway is starting or stopping, or too "
-                                        "many requests are in progress (Retry-After)"))
+                                        s503="the gateway is starting or stopping, too "
+                                        "many requests are in progress, or the request was "
+                                        "shed under overload (Retry-After)"))
     async def decide(request: Request) -> Response:
         received_at = clock()
         body = await parse_body(request, DecideRequest, limits, settings.max_body_bytes)

@@ -124,8 +124,9 @@ class GatewaySettings(BaseSettings):
     loop_prepare_share: float = Field(
         0.25, ge=0, le=1, description="with prepare_workers: the most of its time (over the "
         "last LOOP_SHARE_WINDOW_S) the event loop spends preparing bodies itself; past it, a "
-        "body no worker took in time waits at one up to LATE_WAIT_S, answered late instead of "
-        "holding back every other answer (gateway.service)")
+        "body no worker took in time waits at one until its deadline, and is shed (503) if "
+        "none answered it by then, instead of holding back every other answer "
+        "(gateway.service)")
     rule_client: Literal["fast", "httpx"] = Field(
         "fast", description="fast: the minimal keep-alive HTTP/1.1 client (gateway.http11, "
         "a fraction of httpx's CPU per call: bench/rule_transports.py); httpx: "

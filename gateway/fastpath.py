@@ -4,7 +4,7 @@ A well-formed body is parsed here and given to the same `DecideService.decide_de
 route calls (with prepare workers, the body goes unparsed to `DecideService.decide_body`); a
 body that does not validate, a request the stream's state refuses, or a service not ready
 goes on to the FastAPI route (`services.common.fastpath`), which answers 413 / 415 / 422 /
-403 / 429 / 503 as documented.
+403 / 429 / 503 as documented; a request shed under overload is answered 503 here.
 """
 
 from __future__ import annotations
@@ -18,9 +18,9 @@ from pydantic import ValidationError
 from starlette.types import Send
 
 from proto import DecideRequest, DecideResponse, Limits
-from services.common.asgi import Scope, header, send_body
+from services.common.asgi import Scope, header, send_body, send_json
 from services.common.fastpath import JsonFastPath
-from services.common.http import ServiceError
+from services.common.http import Overloaded, ServiceError
 
 if TYPE_CHECKING:
     from .service import Decided
@@ -56,11 +56,16 @@ class DecideFastPath(JsonFastPath):
         """Answer with `decide(client_request_id=..., client=...)`, or decline (False) when
         it refuses the request: a body that does not validate (None) or that the stream's
         state refuses (ValidationError, ServiceError), which the route answers (422 naming
-        the field, 403, 429)."""
+        the field, 403, 429). A request shed (`Overloaded`) is answered here, 503 at once:
+        the route would parse it."""
         client_request_id = (header(scope, b"x-request-id") or "")[:128] or None
         try:
             decided = await decide(client_request_id=client_request_id,
                                    client=scope.get("state", {}).get("client"))
+        except Overloaded as exc:
+            await send_json(send, exc.status, str(exc), [
+                (name.lower().encode(), value.encode()) for name, value in exc.headers.items()])
+            return True
         except (ValidationError, ServiceError):
             return False
         if decided is None:

@@ -75,8 +75,11 @@ class GatewayMetrics:
                                   "1 for each MLLM replica: its name and base URL",
                                   ["upstream", "url"], registry=r)
         self.rule_calls = Counter("dual_aeb_gateway_rule_calls_total",
-                                  "rule-service calls by outcome (ok, timeout, error, "
-                                  "unavailable, breaker_open, no_time)", ["outcome"], registry=r)
+                                  "rule decisions by where they came from: rule-service "
+                                  "calls (ok, timeout, error, unavailable, rejected, "
+                                  "breaker_open, no_time) or prepare workers (ok, timeout, "
+                                  "error, busy, no_time, queued, shed: answered 503, in_loop)",
+                                  ["outcome"], registry=r)
         self.over_budget = Counter("dual_aeb_gateway_over_budget_total",
                                    "answers that left after their budget (should stay 0)",
                                    registry=r)

@@ -64,7 +64,7 @@ from proto import (
     Scene,
     Source,
 )
-from services.common.http import ServiceError
+from services.common.http import Overloaded, ServiceError
 
 from .arbitration import SEVERITY, Final, Verdict, arbitrate_with, is_fresh, mllm_due
 from .breaker import CircuitBreaker
@@ -89,7 +89,6 @@ _FALLBACK = {"timeout": FallbackReason.MLLM_TIMEOUT, "error": FallbackReason.MLL
 MLLM_CLIENT_SLACK_S = 0.25  # [s] past the MLLM's own deadline (it answers 504) we give up
 
 
-LATE_WAIT_S = 1.0  # [s] past its share (loop_prepare_share), how long a body waits at a worker
 INLINE_DIGEST_BYTES = 64 * 1024  # smaller inputs are hashed inline; larger ones on a thread
 LATE_WAKE = 1.5  # a rule timeout read this many times its length late: this process was
 # starved of CPU (its timer fired late), which says nothing of the rule service
@@ -276,7 +275,7 @@ class DecideService:
         """`decide_deferred` for a body not yet parsed, with prepare workers
         (`gateway.prepare_workers`; this service must have them): None when the body does not
         validate (the caller answers it, naming the field), ValidationError / ServiceError
-        as `check_request` raises.
+        as `check_request` raises, `Overloaded` when it could not be prepared in its budget.
 
         A worker parses the body and makes the rule decision, waited for at most until the
         deadline less `local_rule_reserve_ms` and less what preparing a body costs here (the
@@ -286,26 +285,34 @@ class DecideService:
         reason; when no worker is running, one fails or none answers in time, it does so as
         a fallback (`rule_service_unavailable`). Except when this loop has spent
         `loop_prepare_share` of its recent time preparing: then a body that was busy or timed
-        out waits at the quickest worker, behind what it holds, up to `LATE_WAIT_S`
-        (`queued`: late, but this loop stays free for every other answer); one that timed out
-        keeps its place at its worker unless the worker has skipped it."""
+        out waits at the quickest worker, behind what it holds, until its deadline (`queued`;
+        one that timed out keeps its place at its worker unless the worker has skipped it),
+        and is shed if none answers by then (`shed`: `Overloaded`, and the worker skips it):
+        this loop stays free for every other answer, and no CPU goes to an answer that would
+        leave after its budget."""
         workers = self._workers
         assert workers is not None, "decide_body needs prepare workers"
         t0 = self._clock() if received_at is None else received_at
         s = self.settings
         t = self._clock()
-        timeout = ((t0 - t) * 1e3 + budget_hint(body, s.budget_ms) - s.margin_ms
-                   - s.local_rule_reserve_ms) / 1e3 - workers.cost_s()
+        deadline = t0 + (budget_hint(body, s.budget_ms) - s.margin_ms) / 1e3
+        timeout = deadline - t - s.local_rule_reserve_ms / 1e3 - workers.cost_s()
         outcome, prepared, sent = "no_time", None, None
         try:
             if timeout > 0:
                 outcome, prepared, sent = await self._from_workers(body, timeout)
             if outcome in ("busy", "timeout") and self._loop_share.over(self._clock()):
-                # this loop has prepared its share: the body waits at a worker, late (the
-                # copy a worker holds, if it still may answer it, else a new one)
-                outcome, prepared, sent = await self._from_workers(
-                    body, LATE_WAIT_S, queue=True, sent=sent if outcome == "timeout" else None)
-                outcome = "queued" if outcome == "ok" else outcome
+                # this loop has prepared its share: the body waits at a worker until its
+                # deadline (the copy a worker holds, if it still may answer it, else a new one)
+                left = deadline - self._clock()
+                if left > 0:
+                    outcome, prepared, sent = await self._from_workers(
+                        body, left, queue=True, sent=sent if outcome == "timeout" else None)
+                if outcome != "ok":
+                    self.metrics.rule_call("shed").inc()
+                    raise Overloaded("overloaded: no rule decision could be made within the "
+                                     "budget; this request was shed")
+                outcome = "queued"
         finally:
             if sent is not None:
                 sent.drop()

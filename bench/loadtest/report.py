@@ -345,7 +345,8 @@ def render_markdown(report: dict) -> str:
               "no time for (each answered by the in-process rule, `rule_service_unavailable`); "
               "with prepare workers, `ok` from a worker, `busy` (every worker full: the "
               "gateway's loop prepared it, no fallback reason), `queued` (past the loop's "
-              "share of preparing, a worker answered it late), and `timeout`, `error` and "
+              "share of preparing, a worker answered it by the deadline), `shed` (none did: "
+              "answered 503, an error `http_503` above), and `timeout`, `error` and "
               "`no_time` (the loop's fallback, `rule_service_unavailable`).", "",
               "| streams | rule-service calls by outcome |", "|---|---|"]
     for run in report["runs"]:

@@ -7,6 +7,7 @@ Exceptions and their status codes, mapped in one place (`install_common`):
     ServiceError (status attribute)
      +-- BodyTooLarge            413  the body exceeds the service's `max_body_bytes`
      +-- UnsupportedMediaType    415  a body without `Content-Type: application/json`
+     +-- Overloaded              503  shed: no answer possible within its budget (Retry-After)
      +-- (service subclasses)    e.g. 503 queue full, 504 deadline passed
     pydantic.ValidationError     422  names the field: {"detail": [{"loc": [...], "msg": ...}]}
                                       (a key given twice in one JSON object is one: the
@@ -37,8 +38,9 @@ from starlette.requests import ClientDisconnect
 
 from proto import Limits
 
-__all__ = ["BodyTooLarge", "ServiceError", "UnsupportedMediaType", "check_content_type",
-           "install_common", "is_json", "parse_body", "reject_duplicate_keys", "validate_body"]
+__all__ = ["BodyTooLarge", "Overloaded", "ServiceError", "UnsupportedMediaType",
+           "check_content_type", "install_common", "is_json", "parse_body",
+           "reject_duplicate_keys", "validate_body"]
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -54,6 +56,14 @@ class ServiceError(Exception):
         super().__init__(message)
         if status is not None:
             self.status = status
+
+
+class Overloaded(ServiceError):
+    """More work than can be done within the request's budget: it is shed, answered at once
+    (503 with Retry-After) instead of late."""
+
+    status = 503
+    headers = {"Retry-After": "1"}
 
 
 class BodyTooLarge(ServiceError):

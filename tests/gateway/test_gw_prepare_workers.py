@@ -27,7 +27,7 @@ from gateway.prepare import Prepared, budget_hint, input_digest, prepare
 from gateway.prepare_workers import PrepareWorkers, WorkerGone, WorkersBusy
 from gateway.service import Decided, DecideService
 from proto import Action, DecideRequest, DecideResponse, FallbackReason, Limits
-from services.common.http import ServiceError
+from services.common.http import Overloaded, ServiceError
 from services.rule_aeb import assess
 
 LIMITS = Limits()
@@ -41,7 +41,7 @@ def body(stream: str, t: float, *, ahead_m: float | None = None, frame: str | No
 
 
 def crowded_body(stream: str, t: float, agents: int = 256) -> bytes:
-    """A body of `agents` cars around the ego: tens of milliseconds to prepare."""
+    """A body of `agents` cars around the ego: milliseconds to prepare."""
     raw = decide_body(stream, t, budget_ms=2000.0)
     raw["scene"]["agents"] = [
         {"id": f"car-{i}", "category": "vehicle", "x": 5.0 + (i % 32) * 3.0,
@@ -391,7 +391,7 @@ def test_a_body_that_timed_out_at_a_worker_is_waited_for_there_not_sent_again() 
         async with started(1) as workers:
             sent = workers.send(crowded_body("slow", 1.0), timeout_s=30.0)
             with pytest.raises(TimeoutError):
-                await sent.answer(0.001)  # tens of ms of work: not yet
+                await sent.answer(0.001)  # milliseconds of work: not yet
             assert sent.pending
             prepared = await sent.answer(30.0)  # the same copy, answered
             assert prepared is not None and prepared.stream_id == "slow"
@@ -407,17 +407,19 @@ def test_a_body_that_timed_out_at_a_worker_is_waited_for_there_not_sent_again() 
 
 def test_past_its_share_a_body_that_timed_out_at_a_worker_is_answered_from_there(
         tmp_path: Path) -> None:
-    """Its wait (a 15 ms budget: 5 ms) ends before the worker is done with it; with the loop's
-    share spent, the loop waits for that worker's answer instead of sending the body again or
-    preparing it itself."""
+    """Its wait (a 60 ms budget less a 50 ms reserve and the 5 ms margin: 5 ms, less the
+    workers' mean) ends before the worker is done with it; with the loop's share spent, the
+    loop waits for that worker's answer, up to the deadline, instead of sending the body again
+    or preparing it itself."""
     async def main() -> None:
         workers = PrepareWorkers(1, limits=LIMITS, digest=True)
-        svc = DecideService(GatewaySettings(log_path=None, loop_prepare_share=0.0),
+        svc = DecideService(GatewaySettings(log_path=None, loop_prepare_share=0.0,
+                                            local_rule_reserve_ms=50.0),
                             rule=FakeRule(), local_rule=LocalRuleClient(), mllm=None,
                             log=DecisionLog(tmp_path / "d.jsonl"), prepare_workers=workers)
         await svc.warm_up(DecideRequest.model_validate_json(body("x", 0.0)).scene)
         raw = json.loads(crowded_body("slow", 1.0))
-        raw["budget_ms"] = 15.0
+        raw["budget_ms"] = 60.0
         decided = await svc.decide_body(json.dumps(raw).encode())
         answered = workers.answered
         await svc.aclose()
@@ -426,6 +428,39 @@ def test_past_its_share_a_body_that_timed_out_at_a_worker_is_answered_from_there
         assert in_process_by_stream(tmp_path) == {"slow": False}
         metrics = svc.metrics.registry.get_sample_value
         assert metrics("dual_aeb_gateway_rule_calls_total", {"outcome": "queued"}) == 1
+    run(main)
+
+
+def test_past_its_share_a_body_no_worker_prepares_by_its_deadline_is_shed(
+        tmp_path: Path) -> None:
+    """Its one worker stopped: the body waits there to its deadline, then is shed
+    (`Overloaded`, no decision, no log record) instead of being answered late; the worker,
+    resumed, skips it and answers the next body."""
+    async def main() -> None:
+        workers = PrepareWorkers(1, limits=LIMITS, digest=True)
+        svc = DecideService(GatewaySettings(log_path=None, loop_prepare_share=0.0),
+                            rule=FakeRule(), local_rule=LocalRuleClient(), mllm=None,
+                            log=DecisionLog(tmp_path / "d.jsonl"), prepare_workers=workers)
+        await svc.warm_up(DecideRequest.model_validate_json(body("x", 0.0)).scene)
+        pid = workers.pids[0]
+        assert pid is not None
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            with pytest.raises(Overloaded, match="overloaded") as shed:
+                await svc.decide_body(body("shed", 1.0, budget_ms=300.0))
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        assert shed.value.status == 503 and shed.value.headers == {"Retry-After": "1"}
+        answered = workers.answered
+        later = await svc.decide_body(body("later", 1.1))
+        skipped = workers.answered - answered - 1
+        await svc.aclose()
+        assert later is not None and later.response.fallback_reason is None
+        assert skipped == 1  # the shed body, reached after its time
+        assert in_process_by_stream(tmp_path) == {"later": False}
+        metrics = svc.metrics.registry.get_sample_value
+        assert metrics("dual_aeb_gateway_rule_calls_total", {"outcome": "shed"}) == 1
+        assert metrics("dual_aeb_gateway_rule_calls_total", {"outcome": "ok"}) == 1
     run(main)
 
 
@@ -468,3 +503,31 @@ def test_a_live_gateway_with_prepare_workers_needs_no_rule_service(tmp_path: Pat
     while any(alive(pid) for pid in children):
         assert time.monotonic() < end, "prepare workers outlived the gateway"
         time.sleep(0.05)
+
+
+def test_a_live_gateway_sheds_what_it_cannot_prepare_in_time_with_a_503(tmp_path: Path) -> None:
+    """Its one worker stopped and the loop's share nil: the request is answered 503 with
+    Retry-After within its budget, not decided late; resumed, the worker decides the next."""
+    port = free_port()
+    args = ["cli.main", "serve", "gateway", "--host", "127.0.0.1", "--port", str(port),
+            "--rule-url", f"http://127.0.0.1:{free_port()}", "--mllm-url", "",
+            "--prepare-workers", "1", "--loop-prepare-share", "0",
+            "--log-path", str(tmp_path / "d.jsonl")]
+    json_type = {"content-type": "application/json"}
+    with live(args, port, timeout_s=60.0) as proc, \
+            httpx.Client(base_url=f"http://127.0.0.1:{port}") as client:
+        worker, = (int(p) for p in Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
+                   .read_text().split())
+        os.kill(worker, signal.SIGSTOP)
+        try:
+            shed = client.post("/v1/decide", content=body("car", 0.0, budget_ms=300.0),
+                               headers=json_type)
+        finally:
+            os.kill(worker, signal.SIGCONT)
+        decided = client.post("/v1/decide", content=body("car", 0.1), headers=json_type)
+        metrics = client.get("/metrics").text
+    assert shed.status_code == 503 and shed.headers["retry-after"] == "1"
+    assert shed.json()["detail"].startswith("overloaded")
+    assert decided.status_code == 200 and decided.json()["fallback_reason"] is None
+    assert [r["timestamp"] for r in read_log(tmp_path / "d.jsonl")] == [0.1]
+    assert 'dual_aeb_gateway_rule_calls_total{outcome="shed"} 1.0' in metrics
