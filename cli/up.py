@@ -58,12 +58,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
+from services.common.cpu import set_autogroup
 from services.rule_aeb.config import RuleConfig
 
 __all__ = ["CURL_BODY", "MLLM_NICE", "RESTART_INITIAL_S", "RESTART_MAX_S", "RESTART_RESET_S",
            "UNTRAINED_MLLM_FLOOR_S", "Backoff", "ChildSpec", "StartFailed", "Supervisor",
            "add_arguments", "child_setup", "describe_exit", "mllm_cpu_idle_flags", "niceness",
-           "run", "set_autogroup", "spawn", "untrained_floor_flags"]
+           "run", "spawn", "untrained_floor_flags"]
 
 PLAN = [{"t": 0.5 * i, "x": 5.0 * i, "y": 0.0} for i in range(1, 7)]
 CURL_BODY = {"stream_id": "car-1", "timestamp": 0.0, "budget_ms": 50, "scene": {
@@ -84,11 +85,6 @@ MLLM_NICE = 10
 # so that parsing and the rule decision run beside the gateway's loop, not through the rule
 # service (docs/loadtest.md, "Results")
 PREPARE_WORKERS = 2
-# a session's scheduling group and its niceness (Linux with CONFIG_SCHED_AUTOGROUP); an
-# unprivileged write may be refused for 100 ms after anyone's last one
-AUTOGROUP_PATH = "/proc/self/autogroup"
-AUTOGROUP_TRIES = 5
-AUTOGROUP_RETRY_S = 0.11
 # [s] the restart backoff: the first delay, its cap, and how long a restarted child must stay
 # ready before its next death waits the first delay again (the flags' defaults)
 RESTART_INITIAL_S = 0.5
@@ -398,37 +394,6 @@ def child_setup(nice: int) -> None:  # pragma: no cover - in the child, fork to 
     niceness = os.nice(nice)  # before exec: every thread the service starts inherits it
     if niceness:  # (a new session starts at 0)
         set_autogroup(niceness)
-
-
-def set_autogroup(nice: int) -> None:  # pragma: no cover - in the child, fork to exec
-    """Give the calling process's session (its Linux autogroup) the niceness `nice`.
-
-    Where the kernel schedules by autogroup (`/proc/sys/kernel/sched_autogroup_enabled`, on
-    by default in most distributions' kernels), CPU time is shared between sessions first
-    and a process's own niceness ranks it only within its session. Every child runs in a
-    session of its own (see `spawn`), so its niceness alone would leave it an equal share
-    beside the others; its session's niceness, kept equal to its own, is what ranks it
-    (sched(7), "The autogroup feature"). Without autogroup support there is no such file,
-    and the process's niceness is what counts. An unprivileged process may set one autogroup
-    niceness per 100 ms, system-wide (EAGAIN otherwise): tried again a few times, then a
-    warning on stderr, and the child runs without it.
-    """
-    error: OSError | None = None
-    for _ in range(AUTOGROUP_TRIES):
-        try:
-            with open(AUTOGROUP_PATH, "w") as group:
-                group.write(str(nice))
-            return
-        except FileNotFoundError:
-            return
-        except BlockingIOError as exc:  # refused for now: again after the kernel's 100 ms
-            error = exc
-            time.sleep(AUTOGROUP_RETRY_S)
-        except OSError as exc:
-            error = exc
-            break
-    os.write(2, f"dual-aeb up: could not lower the session's CPU priority to niceness "
-                f"{nice} ({error}); it shares the CPU equally with the others\n".encode())
 
 
 def spawn(command: list[str], *, nice: int = 0) -> subprocess.Popen:

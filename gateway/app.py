@@ -84,7 +84,8 @@ def build_service(settings: GatewaySettings, *, rule: RuleClient | None = None,
     log = open_log(settings)
     local_rule = local_rule or LocalRuleClient.from_environment()
     workers = PrepareWorkers(settings.prepare_workers, limits=settings.limits,
-                          digest=log is not None) if settings.prepare_workers else None
+                             digest=log is not None, nice=settings.prepare_workers_nice) \
+        if settings.prepare_workers else None
     return DecideService(settings, rule=rule, local_rule=local_rule, mllm=mllm, log=log,
                          metrics=metrics, prepare_workers=workers, clock=clock)
 

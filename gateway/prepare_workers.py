@@ -20,7 +20,9 @@ environment, so the rule core reads the rule service's `DUAL_AEB_RULE_CORE__*` s
 a session of its own: Linux shares CPU time between sessions first (autogroups), and a
 worker that sleeps between bodies, inside the gateway's session, would get that session's
 share only on the CPU where the session has been busy, against an MLLM computing steadily
-in its own.
+in its own. Workers run `nice` steps below the gateway (their sessions too): under overload
+the loop, which answers every request and sheds what cannot be prepared in time, must not
+wait for the CPU behind the work it hands out.
 
 The loop sends each body with its length and the time (`time.monotonic`, the same clock in
 every process) after which the worker could no longer answer it in time (the end of the
@@ -61,6 +63,7 @@ from pathlib import Path
 from typing import Any
 
 from proto import Limits
+from services.common.cpu import set_autogroup
 
 from .prepare import Prepared, prepare
 
@@ -261,11 +264,13 @@ class PrepareWorkers:
     """`count` prepare workers under one loop (see the module docstring)."""
 
     def __init__(self, count: int, *, limits: Limits, digest: bool,
-                 max_held: int = MAX_HELD) -> None:
-        if count < 1 or max_held < 1:
-            raise ValueError(f"count and max_held must be at least 1, got {count}, {max_held}")
+                 max_held: int = MAX_HELD, nice: int = 0) -> None:
+        if count < 1 or max_held < 1 or nice < 0:
+            raise ValueError(f"count and max_held must be at least 1 and nice at least 0, "
+                             f"got {count}, {max_held}, {nice}")
         self._max_held = max_held
-        argv = ["--limits", limits.model_dump_json()] + (["--digest"] if digest else [])
+        argv = ["--limits", limits.model_dump_json(), "--nice", str(nice)] \
+            + (["--digest"] if digest else [])
         self._workers = [_Worker(i, argv) for i in range(count)]
         self._warm_up_body = b""
         self._restarts: set[asyncio.Task[None]] = set()
@@ -414,8 +419,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fd", type=int, required=True, help="its end of the socketpair")
     parser.add_argument("--limits", required=True, help="proto.Limits as JSON")
     parser.add_argument("--digest", action="store_true", help="hash the inputs for the log")
+    parser.add_argument("--nice", type=int, default=0,
+                        help="steps below the gateway's CPU priority, its session's too")
     args = parser.parse_args(argv)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C stops the gateway; we follow it
+    if args.nice:
+        set_autogroup(os.nice(args.nice))
     sock = socket.socket(fileno=args.fd)
     with contextlib.suppress(BrokenPipeError, ConnectionResetError), sock:
         _serve(sock, Limits.model_validate_json(args.limits), args.digest)

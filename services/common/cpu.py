@@ -1,6 +1,7 @@
 """A process that computes for seconds yields the CPU to those that answer in milliseconds.
 
     run_when_idle()   # every thread of this process (and each it starts later) at SCHED_IDLE
+    set_autogroup(5)  # this process's session (its Linux autogroup) at niceness 5
 
 Niceness alone leaves a low-priority process's thread running when a quick one wakes: the
 kernel lets the running thread finish its slice first, and a CPU where it runs counts as
@@ -15,9 +16,16 @@ from __future__ import annotations
 
 import os
 import sys
+import time
 from pathlib import Path
 
-__all__ = ["run_when_idle"]
+__all__ = ["set_autogroup", "run_when_idle"]
+
+# a session's scheduling group and its niceness (Linux with CONFIG_SCHED_AUTOGROUP); an
+# unprivileged write may be refused for 100 ms after anyone's last one
+AUTOGROUP_PATH = "/proc/self/autogroup"
+AUTOGROUP_TRIES = 5
+AUTOGROUP_RETRY_S = 0.11
 
 
 def run_when_idle() -> bool:
@@ -35,3 +43,34 @@ def run_when_idle() -> bool:
         except ProcessLookupError:  # the thread ended meanwhile
             pass
     return True
+
+
+def set_autogroup(nice: int) -> None:
+    """Give the calling process's session (its Linux autogroup) the niceness `nice`.
+
+    Where the kernel schedules by autogroup (`/proc/sys/kernel/sched_autogroup_enabled`, on
+    by default in most distributions' kernels), CPU time is shared between sessions first
+    and a process's own niceness ranks it only within its session. A process in a session
+    of its own (`dual-aeb up`'s children, the gateway's prepare workers) would get an equal
+    share beside the others by its niceness alone; its session's niceness, kept equal to its
+    own, is what ranks it (sched(7), "The autogroup feature"). Without autogroup support
+    there is no such file, and the process's niceness is what counts. An unprivileged
+    process may set one autogroup niceness per 100 ms, system-wide (EAGAIN otherwise): tried
+    again a few times, then a warning on stderr, and the process runs without it.
+    """
+    error: OSError | None = None
+    for _ in range(AUTOGROUP_TRIES):
+        try:
+            with open(AUTOGROUP_PATH, "w") as group:
+                group.write(str(nice))
+            return
+        except FileNotFoundError:
+            return
+        except BlockingIOError as exc:  # refused for now: again after the kernel's 100 ms
+            error = exc
+            time.sleep(AUTOGROUP_RETRY_S)
+        except OSError as exc:
+            error = exc
+            break
+    os.write(2, f"could not lower the session's CPU priority to niceness {nice} ({error}); "
+                "it shares the CPU equally with the others\n".encode())

@@ -313,6 +313,22 @@ def test_the_service_decides_bodies_with_its_workers_and_falls_back_in_the_loop(
     run(main)
 
 
+def test_workers_run_their_niceness_below_the_gateway_sessions_too() -> None:
+    """`nice` steps below this process, and their sessions (Linux autogroups) at it too,
+    where the kernel has them: else the session's weight alone would rank them."""
+    async def main() -> None:
+        own = os.getpriority(os.PRIO_PROCESS, 0)
+        async with started(1, nice=3) as workers:
+            pid = workers.pids[0]
+            assert pid is not None
+            assert os.getpriority(os.PRIO_PROCESS, pid) == min(19, own + 3)
+            group = Path(f"/proc/{pid}/autogroup")
+            if group.exists():
+                assert group.read_text().split()[-1] == str(min(19, own + 3))
+            assert await workers.prepare(body("car", 1.0), timeout_s=30.0) is not None
+    run(main)
+
+
 def test_a_short_budget_leaves_no_time_for_a_worker_and_the_loop_decides(
         tmp_path: Path) -> None:
     """The budget the body names bounds the wait: with the gateway's 50 ms a worker answers;

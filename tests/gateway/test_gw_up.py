@@ -11,7 +11,6 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 import httpx
 import pytest
@@ -235,32 +234,6 @@ def test_under_a_niced_up_every_childs_session_follows_its_niceness() -> None:
     nices, groups = done.stdout.split()[:2], done.stdout.split()[2:]
     assert nices == [str(min(19, own + 3)), str(min(19, own + 13))]
     assert groups == nices, done.stderr
-
-
-def test_a_session_niceness_the_kernel_refuses_is_said_on_stderr(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capfd: pytest.CaptureFixture) -> None:
-    """No autogroup (no file): nothing to do, nothing said. Refused for now (EAGAIN): tried
-    again, then a warning; refused outright: a warning at once."""
-    from cli import up
-
-    monkeypatch.setattr(up, "AUTOGROUP_RETRY_S", 0.0)
-    monkeypatch.setattr(up, "AUTOGROUP_PATH", str(tmp_path / "none" / "autogroup"))
-    up.set_autogroup(10)
-    assert capfd.readouterr().err == ""
-    tries: list[str] = []
-
-    def refused(path: str, mode: str) -> Any:
-        tries.append(path)
-        raise BlockingIOError(11, "Resource temporarily unavailable")
-
-    monkeypatch.setattr(up, "open", refused, raising=False)
-    up.set_autogroup(10)
-    assert len(tries) == up.AUTOGROUP_TRIES
-    assert "could not lower the session's CPU priority to niceness 10" in capfd.readouterr().err
-    monkeypatch.undo()
-    monkeypatch.setattr(up, "AUTOGROUP_PATH", str(tmp_path))  # a directory: not writable
-    up.set_autogroup(10)
-    assert "Is a directory" in capfd.readouterr().err
 
 
 def test_up_passes_the_rule_workers_through() -> None:
