@@ -127,10 +127,11 @@ class GatewaySettings(BaseSettings):
         "that the event loop, which answers and sheds, is not starved by the work it hands "
         "out")
     loop_prepare_share: float = Field(
-        0.25, ge=0, le=1, description="with prepare_workers: the most of its time (over the "
+        0.0, ge=0, le=1, description="with prepare_workers: the most of its time (over the "
         "last LOOP_SHARE_WINDOW_S) the event loop spends preparing bodies itself; past it, a "
         "body no worker took in time waits at one until its deadline, and is shed (503) if "
-        "none answered it by then, instead of holding back every other answer "
+        "none answered it by then, instead of holding back every other answer; 0: the loop "
+        "prepares only what no worker can (none running, or no time to send one) "
         "(gateway.service)")
     rule_client: Literal["fast", "httpx"] = Field(
         "fast", description="fast: the minimal keep-alive HTTP/1.1 client (gateway.http11, "

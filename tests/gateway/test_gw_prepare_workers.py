@@ -370,11 +370,13 @@ def in_process_by_stream(tmp_path: Path) -> dict[str, bool]:
     return {r["stream_id"]: r["rule"]["in_process"] for r in read_log(tmp_path / "d.jsonl")}
 
 
-def test_with_every_worker_busy_the_loop_shares_the_work(tmp_path: Path) -> None:
-    """One worker holding one body: a second body at the same time is prepared by the loop
-    itself, the same decision, no fallback reason, nothing queued behind the worker."""
+def test_with_a_share_and_every_worker_busy_the_loop_shares_the_work(tmp_path: Path) -> None:
+    """With a share of its time to spend (`loop_prepare_share`; the default is none), one
+    worker holding one body: a second body at the same time is prepared by the loop itself,
+    the same decision, no fallback reason, nothing queued behind the worker."""
     async def main() -> None:
-        svc, first, second = await two_at_once(tmp_path, GatewaySettings(log_path=None))
+        svc, first, second = await two_at_once(tmp_path, GatewaySettings(
+            log_path=None, loop_prepare_share=0.25))
 
         def decision(response: DecideResponse) -> DecideResponse:  # without its timings
             return response.model_copy(update={
@@ -390,11 +392,10 @@ def test_with_every_worker_busy_the_loop_shares_the_work(tmp_path: Path) -> None
 
 def test_past_its_share_the_loop_leaves_a_busy_body_queued_at_a_worker(
         tmp_path: Path) -> None:
-    """With the loop's share of preparing spent (here: none allowed), the body no worker had
-    room for waits behind the worker's instead of being prepared in the loop."""
+    """With the loop's share of preparing spent (by default none is allowed), the body no
+    worker had room for waits behind the worker's instead of being prepared in the loop."""
     async def main() -> None:
-        svc, _, _ = await two_at_once(tmp_path, GatewaySettings(log_path=None,
-                                                                loop_prepare_share=0.0))
+        svc, _, _ = await two_at_once(tmp_path, GatewaySettings(log_path=None))
         assert in_process_by_stream(tmp_path) == {"a": False, "b": False}
         metrics = svc.metrics.registry.get_sample_value
         assert metrics("dual_aeb_gateway_rule_calls_total", {"outcome": "queued"}) == 1
@@ -477,6 +478,33 @@ def test_past_its_share_a_body_no_worker_prepares_by_its_deadline_is_shed(
         metrics = svc.metrics.registry.get_sample_value
         assert metrics("dual_aeb_gateway_rule_calls_total", {"outcome": "shed"}) == 1
         assert metrics("dual_aeb_gateway_rule_calls_total", {"outcome": "ok"}) == 1
+    run(main)
+
+
+def test_within_its_share_the_loop_decides_a_body_its_worker_did_not_answer_in_time(
+        tmp_path: Path) -> None:
+    """The one worker stopped, the loop's share not spent: the timed-out body is prepared in
+    the loop as a fallback (`rule_service_unavailable`), within its budget, not shed."""
+    async def main() -> None:
+        workers = PrepareWorkers(1, limits=LIMITS, digest=True)
+        svc = DecideService(GatewaySettings(log_path=None, loop_prepare_share=1.0),
+                            rule=FakeRule(), local_rule=LocalRuleClient(), mllm=None,
+                            log=DecisionLog(tmp_path / "d.jsonl"), prepare_workers=workers)
+        await svc.warm_up(DecideRequest.model_validate_json(body("x", 0.0)).scene)
+        pid = workers.pids[0]
+        assert pid is not None
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            decided = await svc.decide_body(body("car", 1.0, budget_ms=300.0))
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        await svc.aclose()
+        assert decided is not None
+        assert decided.response.fallback_reason is FallbackReason.RULE_SERVICE_UNAVAILABLE
+        assert in_process_by_stream(tmp_path) == {"car": True}
+        metrics = svc.metrics.registry.get_sample_value
+        assert metrics("dual_aeb_gateway_rule_calls_total", {"outcome": "timeout"}) == 1
+        assert metrics("dual_aeb_gateway_rule_calls_total", {"outcome": "shed"}) is None
     run(main)
 
 
