@@ -10,7 +10,7 @@ import math
 import os
 import signal
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +47,20 @@ def crowded_body(stream: str, t: float, agents: int = 256) -> bytes:
         {"id": f"car-{i}", "category": "vehicle", "x": 5.0 + (i % 32) * 3.0,
          "y": -12.0 + (i // 32) * 3.0, "heading": 0.0, "speed": 5.0, "length": 4.5,
          "width": 1.8} for i in range(agents)]
+    return json.dumps(raw).encode()
+
+
+def slow_body(stream: str, t: float) -> bytes:
+    """A body at the limits: 256 cars with 64-point predictions, 64 drivable-area rings of
+    1024 vertices; hundreds of milliseconds to prepare."""
+    raw = json.loads(crowded_body(stream, t))
+    for agent in raw["scene"]["agents"]:
+        agent["prediction"] = [{"t": 0.1 * (k + 1), "x": agent["x"] + 0.5 * (k + 1),
+                                "y": agent["y"], "heading": 0.0} for k in range(64)]
+    raw["scene"]["drivable_area"] = [
+        [[(60.0 + j * 0.01) * math.cos(2 * math.pi * i / 1024),
+          (60.0 + j * 0.01) * math.sin(2 * math.pi * i / 1024)] for i in range(1024)]
+        for j in range(64)]
     return json.dumps(raw).encode()
 
 
@@ -165,7 +179,7 @@ def test_an_answer_that_comes_too_late_is_dropped_and_the_next_gets_its_own() ->
             (worker,) = workers._workers
             worker.cost_s = 0.0  # an estimate that proves wrong: the body is sent
             with pytest.raises(TimeoutError):  # (answered after the wait, or skipped)
-                await workers.prepare(crowded_body("first", 1.0), timeout_s=0.002)
+                await workers.prepare(slow_body("first", 1.0), timeout_s=0.002)
             second = await workers.prepare(body("second", 2.0), timeout_s=30.0)
             assert second is not None and second.stream_id == "second"
             assert worker.outstanding == 0
@@ -351,6 +365,27 @@ def test_a_short_budget_leaves_no_time_for_a_worker_and_the_loop_decides(
     run(main)
 
 
+async def one_worker_service(tmp_path: Path, settings: GatewaySettings
+                             ) -> tuple[DecideService, PrepareWorkers]:
+    """A service with one prepare worker, warmed up, logging to `tmp_path / "d.jsonl"`."""
+    workers = PrepareWorkers(1, limits=LIMITS, digest=True)
+    svc = DecideService(settings, rule=FakeRule(), local_rule=LocalRuleClient(), mllm=None,
+                        log=DecisionLog(tmp_path / "d.jsonl"), prepare_workers=workers)
+    await svc.warm_up(DecideRequest.model_validate_json(body("x", 0.0)).scene)
+    return svc, workers
+
+
+@contextlib.contextmanager
+def stopped(pid: int | None) -> Iterator[None]:
+    """The process `pid` stopped (SIGSTOP) inside the block, resumed after it."""
+    assert pid is not None
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        yield
+    finally:
+        os.kill(pid, signal.SIGCONT)
+
+
 async def two_at_once(tmp_path: Path, settings: GatewaySettings
                       ) -> tuple[DecideService, Decided, Decided]:
     """Bodies "a" and "b" at the same time, to a service with one worker that holds one."""
@@ -406,9 +441,9 @@ def test_past_its_share_the_loop_leaves_a_busy_body_queued_at_a_worker(
 def test_a_body_that_timed_out_at_a_worker_is_waited_for_there_not_sent_again() -> None:
     async def main() -> None:
         async with started(1) as workers:
-            sent = workers.send(crowded_body("slow", 1.0), timeout_s=30.0)
+            sent = workers.send(slow_body("slow", 1.0), timeout_s=30.0)
             with pytest.raises(TimeoutError):
-                await sent.answer(0.001)  # milliseconds of work: not yet
+                await sent.answer(0.001)  # hundreds of ms of work: not yet
             assert sent.pending
             prepared = await sent.answer(30.0)  # the same copy, answered
             assert prepared is not None and prepared.stream_id == "slow"
@@ -424,20 +459,14 @@ def test_a_body_that_timed_out_at_a_worker_is_waited_for_there_not_sent_again() 
 
 def test_past_its_share_a_body_that_timed_out_at_a_worker_is_answered_from_there(
         tmp_path: Path) -> None:
-    """Its wait (a 60 ms budget less a 50 ms reserve and the 5 ms margin: 5 ms, less the
-    workers' mean) ends before the worker is done with it; with the loop's share spent, the
-    loop waits for that worker's answer, up to the deadline, instead of sending the body again
-    or preparing it itself."""
+    """Its wait (the 2 s budget less a 1945 ms reserve and the 5 ms margin: 50 ms, less the
+    workers' mean) ends before the worker is done with it (hundreds of ms); with the loop's
+    share spent, the loop waits for that worker's answer, up to the deadline, instead of
+    sending the body again or preparing it itself."""
     async def main() -> None:
-        workers = PrepareWorkers(1, limits=LIMITS, digest=True)
-        svc = DecideService(GatewaySettings(log_path=None, loop_prepare_share=0.0,
-                                            local_rule_reserve_ms=50.0),
-                            rule=FakeRule(), local_rule=LocalRuleClient(), mllm=None,
-                            log=DecisionLog(tmp_path / "d.jsonl"), prepare_workers=workers)
-        await svc.warm_up(DecideRequest.model_validate_json(body("x", 0.0)).scene)
-        raw = json.loads(crowded_body("slow", 1.0))
-        raw["budget_ms"] = 60.0
-        decided = await svc.decide_body(json.dumps(raw).encode())
+        svc, workers = await one_worker_service(tmp_path, GatewaySettings(
+            log_path=None, loop_prepare_share=0.0, local_rule_reserve_ms=1945.0))
+        decided = await svc.decide_body(slow_body("slow", 1.0))
         answered = workers.answered
         await svc.aclose()
         assert decided is not None and decided.response.fallback_reason is None
@@ -454,19 +483,11 @@ def test_past_its_share_a_body_no_worker_prepares_by_its_deadline_is_shed(
     (`Overloaded`, no decision, no log record) instead of being answered late; the worker,
     resumed, skips it and answers the next body."""
     async def main() -> None:
-        workers = PrepareWorkers(1, limits=LIMITS, digest=True)
-        svc = DecideService(GatewaySettings(log_path=None, loop_prepare_share=0.0),
-                            rule=FakeRule(), local_rule=LocalRuleClient(), mllm=None,
-                            log=DecisionLog(tmp_path / "d.jsonl"), prepare_workers=workers)
-        await svc.warm_up(DecideRequest.model_validate_json(body("x", 0.0)).scene)
-        pid = workers.pids[0]
-        assert pid is not None
-        os.kill(pid, signal.SIGSTOP)
-        try:
+        svc, workers = await one_worker_service(
+            tmp_path, GatewaySettings(log_path=None, loop_prepare_share=0.0))
+        with stopped(workers.pids[0]):
             with pytest.raises(Overloaded, match="overloaded") as shed:
                 await svc.decide_body(body("shed", 1.0, budget_ms=300.0))
-        finally:
-            os.kill(pid, signal.SIGCONT)
         assert shed.value.status == 503 and shed.value.headers == {"Retry-After": "1"}
         answered = workers.answered
         later = await svc.decide_body(body("later", 1.1))
@@ -486,18 +507,10 @@ def test_within_its_share_the_loop_decides_a_body_its_worker_did_not_answer_in_t
     """The one worker stopped, the loop's share not spent: the timed-out body is prepared in
     the loop as a fallback (`rule_service_unavailable`), within its budget, not shed."""
     async def main() -> None:
-        workers = PrepareWorkers(1, limits=LIMITS, digest=True)
-        svc = DecideService(GatewaySettings(log_path=None, loop_prepare_share=1.0),
-                            rule=FakeRule(), local_rule=LocalRuleClient(), mllm=None,
-                            log=DecisionLog(tmp_path / "d.jsonl"), prepare_workers=workers)
-        await svc.warm_up(DecideRequest.model_validate_json(body("x", 0.0)).scene)
-        pid = workers.pids[0]
-        assert pid is not None
-        os.kill(pid, signal.SIGSTOP)
-        try:
+        svc, workers = await one_worker_service(
+            tmp_path, GatewaySettings(log_path=None, loop_prepare_share=1.0))
+        with stopped(workers.pids[0]):
             decided = await svc.decide_body(body("car", 1.0, budget_ms=300.0))
-        finally:
-            os.kill(pid, signal.SIGCONT)
         await svc.aclose()
         assert decided is not None
         assert decided.response.fallback_reason is FallbackReason.RULE_SERVICE_UNAVAILABLE
@@ -562,12 +575,9 @@ def test_a_live_gateway_sheds_what_it_cannot_prepare_in_time_with_a_503(tmp_path
             httpx.Client(base_url=f"http://127.0.0.1:{port}") as client:
         worker, = (int(p) for p in Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
                    .read_text().split())
-        os.kill(worker, signal.SIGSTOP)
-        try:
+        with stopped(worker):
             shed = client.post("/v1/decide", content=body("car", 0.0, budget_ms=300.0),
                                headers=json_type)
-        finally:
-            os.kill(worker, signal.SIGCONT)
         decided = client.post("/v1/decide", content=body("car", 0.1), headers=json_type)
         metrics = client.get("/metrics").text
     assert shed.status_code == 503 and shed.headers["retry-after"] == "1"
