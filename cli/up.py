@@ -58,7 +58,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
-from services.common.cpu import set_autogroup
+from services.common.cpu import lower_priority
 from services.rule_aeb.config import RuleConfig
 
 __all__ = ["CURL_BODY", "MLLM_NICE", "RESTART_INITIAL_S", "RESTART_MAX_S", "RESTART_RESET_S",
@@ -385,15 +385,13 @@ class Supervisor:
 
 def child_setup(nice: int) -> None:  # pragma: no cover - in the child, fork to exec
     """Die with the parent (Linux), then lower the CPU priority by `nice` steps, the
-    child's session with it (`set_autogroup`)."""
+    child's session with it (`lower_priority`)."""
     if sys.platform.startswith("linux"):
         import ctypes
 
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG: die with `up`, even after kill -9
-    niceness = os.nice(nice)  # before exec: every thread the service starts inherits it
-    if niceness:  # (a new session starts at 0)
-        set_autogroup(niceness)
+    lower_priority(nice)  # before exec: every thread the service starts inherits it
 
 
 def spawn(command: list[str], *, nice: int = 0) -> subprocess.Popen:

@@ -123,7 +123,7 @@ class GatewaySettings(BaseSettings):
         "rule service is not called; 0: the loop parses and the rule service decides")
     prepare_workers_nice: int = Field(
         5, ge=0, le=19, description="with prepare_workers: how many steps below the gateway's "
-        "CPU priority they run (their sessions too, services.common.cpu.set_autogroup), so "
+        "CPU priority they run (their sessions too, services.common.cpu.lower_priority), so "
         "that the event loop, which answers and sheds, is not starved by the work it hands "
         "out")
     loop_prepare_share: float = Field(

@@ -63,7 +63,7 @@ from pathlib import Path
 from typing import Any
 
 from proto import Limits
-from services.common.cpu import set_autogroup
+from services.common.cpu import lower_priority
 
 from .prepare import Prepared, prepare
 
@@ -423,8 +423,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="steps below the gateway's CPU priority, its session's too")
     args = parser.parse_args(argv)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C stops the gateway; we follow it
-    if args.nice:
-        set_autogroup(os.nice(args.nice))
+    lower_priority(args.nice)
     sock = socket.socket(fileno=args.fd)
     with contextlib.suppress(BrokenPipeError, ConnectionResetError), sock:
         _serve(sock, Limits.model_validate_json(args.limits), args.digest)

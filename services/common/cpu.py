@@ -1,7 +1,8 @@
 """A process that computes for seconds yields the CPU to those that answer in milliseconds.
 
-    run_when_idle()   # every thread of this process (and each it starts later) at SCHED_IDLE
-    set_autogroup(5)  # this process's session (its Linux autogroup) at niceness 5
+    run_when_idle()    # every thread of this process (and each it starts later) at SCHED_IDLE
+    set_autogroup(5)   # this process's session (its Linux autogroup) at niceness 5
+    lower_priority(5)  # 5 steps below the current niceness, this process's session with it
 
 Niceness alone leaves a low-priority process's thread running when a quick one wakes: the
 kernel lets the running thread finish its slice first, and a CPU where it runs counts as
@@ -19,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-__all__ = ["set_autogroup", "run_when_idle"]
+__all__ = ["lower_priority", "run_when_idle", "set_autogroup"]
 
 # a session's scheduling group and its niceness (Linux with CONFIG_SCHED_AUTOGROUP); an
 # unprivileged write may be refused for 100 ms after anyone's last one
@@ -74,3 +75,13 @@ def set_autogroup(nice: int) -> None:
             break
     os.write(2, f"could not lower the session's CPU priority to niceness {nice} ({error}); "
                 "it shares the CPU equally with the others\n".encode())
+
+
+def lower_priority(steps: int) -> int:
+    """Lower this process's CPU priority by `steps` (threads started later inherit it), and
+    its session's with it (`set_autogroup`; a new session starts at 0, so a niceness
+    inherited from the parent is set there too). Returns the new niceness."""
+    niceness = os.nice(steps)
+    if niceness:
+        set_autogroup(niceness)
+    return niceness
