@@ -248,7 +248,7 @@ class DecideService:
         `decision_id` of the gateway's own (uuid4 hex: unique whatever clients send)."""
         t0 = self._clock() if received_at is None else received_at
         self.check_request(request, client)
-        deadline = self._deadline(request, t0)
+        deadline = self._deadline(t0, self._budget_ms(request))
         scene_json = request.scene.model_dump_json().encode()
         digest: Future[str] | str | None = None
         if self._log is not None and request.frame is not None \
@@ -295,7 +295,7 @@ class DecideService:
         t0 = self._clock() if received_at is None else received_at
         s = self.settings
         t = self._clock()
-        deadline = t0 + (budget_hint(body, s.budget_ms) - s.margin_ms) / 1e3
+        deadline = self._deadline(t0, budget_hint(body, s.budget_ms))
         timeout = deadline - t - s.local_rule_reserve_ms / 1e3 - workers.cost_s()
         outcome, prepared, sent = "no_time", None, None
         try:
@@ -363,8 +363,9 @@ class DecideService:
                 sent.drop()
             raise
 
-    def _deadline(self, request: RequestHead, t0: float) -> float:
-        return t0 + (self._budget_ms(request) - self.settings.margin_ms) / 1e3
+    def _deadline(self, t0: float, budget_ms: float) -> float:
+        """[s] when an answer received at `t0` with `budget_ms` must leave: less the margin."""
+        return t0 + (budget_ms - self.settings.margin_ms) / 1e3
 
     def _budget_ms(self, request: RequestHead) -> float:
         return request.budget_ms if request.budget_ms is not None else self.settings.budget_ms
@@ -377,7 +378,7 @@ class DecideService:
         `in_process`: the rule decision was made in this loop."""
         decision_id = uuid.uuid4().hex
         budget_ms = self._budget_ms(request)
-        deadline = self._deadline(request, t0)
+        deadline = self._deadline(t0, budget_ms)
         state = self.streams.get(request.stream_id, owner=client)
         state.observe(request.timestamp, request.frame)
         state.note_rule(request.timestamp, rule)
