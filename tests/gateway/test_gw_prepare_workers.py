@@ -24,7 +24,7 @@ from gateway.config import GatewaySettings
 from gateway.decision_log import DecisionLog, read_log
 from gateway.loop_share import LoopShare
 from gateway.prepare import Prepared, budget_hint, input_digest, prepare
-from gateway.prepare_workers import PrepareWorkers, WorkerGone, WorkersBusy
+from gateway.prepare_workers import MAX_HELD, PrepareWorkers, WorkerGone, WorkersBusy
 from gateway.service import Decided, DecideService
 from proto import Action, DecideRequest, DecideResponse, FallbackReason, Limits
 from services.common.http import Overloaded, ServiceError
@@ -287,15 +287,35 @@ def test_a_worker_that_keeps_failing_to_start_is_retried_less_and_less_often(
     run(main)
 
 
+async def one_worker_service(tmp_path: Path, settings: GatewaySettings, *,
+                             rule: FakeRule | None = None, max_held: int = MAX_HELD
+                             ) -> tuple[DecideService, PrepareWorkers]:
+    """A service with one prepare worker, warmed up, logging to `tmp_path / "d.jsonl"`."""
+    workers = PrepareWorkers(1, limits=LIMITS, digest=True, max_held=max_held)
+    svc = DecideService(settings, rule=rule or FakeRule(), local_rule=LocalRuleClient(),
+                        mllm=None,
+                        log=DecisionLog(tmp_path / "d.jsonl"), prepare_workers=workers)
+    await svc.warm_up(DecideRequest.model_validate_json(body("x", 0.0)).scene)
+    return svc, workers
+
+
+@contextlib.contextmanager
+def stopped(pid: int | None) -> Iterator[None]:
+    """The process `pid` stopped (SIGSTOP) inside the block, resumed after it."""
+    assert pid is not None
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        yield
+    finally:
+        os.kill(pid, signal.SIGCONT)
+
+
 def test_the_service_decides_bodies_with_its_workers_and_falls_back_in_the_loop(
         tmp_path: Path) -> None:
     async def main() -> None:
         rule = FakeRule()  # the rule service's client: must not be called
-        workers = PrepareWorkers(1, limits=LIMITS, digest=True)
-        svc = DecideService(GatewaySettings(log_path=None), rule=rule,
-                            local_rule=LocalRuleClient(), mllm=None,
-                            log=DecisionLog(tmp_path / "d.jsonl"), prepare_workers=workers)
-        await svc.warm_up(DecideRequest.model_validate_json(body("x", 0.0)).scene)
+        svc, workers = await one_worker_service(tmp_path, GatewaySettings(log_path=None),
+                                                rule=rule)
         assert svc.health()["prepare_workers"] == {"running": 1, "configured": 1}
         assert svc.health()["status"] == "ready"
         raw = body("car", 1.0, ahead_m=12.0)
@@ -348,11 +368,7 @@ def test_a_short_budget_leaves_no_time_for_a_worker_and_the_loop_decides(
     """The budget the body names bounds the wait: with the gateway's 50 ms a worker answers;
     with 10 ms (5 ms margin, 5 ms reserve) there is no time to send it one."""
     async def main() -> None:
-        workers = PrepareWorkers(1, limits=LIMITS, digest=True)
-        svc = DecideService(GatewaySettings(log_path=None),
-                            rule=FakeRule(), local_rule=LocalRuleClient(), mllm=None,
-                            log=DecisionLog(tmp_path / "d.jsonl"), prepare_workers=workers)
-        await svc.warm_up(DecideRequest.model_validate_json(body("x", 0.0)).scene)
+        svc, _ = await one_worker_service(tmp_path, GatewaySettings(log_path=None))
         assert await svc.decide_body(body("car", 1.0)) is not None
         short = await svc.decide_body(body("car", 1.1, budget_ms=10.0))
         await svc.aclose()
@@ -365,34 +381,10 @@ def test_a_short_budget_leaves_no_time_for_a_worker_and_the_loop_decides(
     run(main)
 
 
-async def one_worker_service(tmp_path: Path, settings: GatewaySettings
-                             ) -> tuple[DecideService, PrepareWorkers]:
-    """A service with one prepare worker, warmed up, logging to `tmp_path / "d.jsonl"`."""
-    workers = PrepareWorkers(1, limits=LIMITS, digest=True)
-    svc = DecideService(settings, rule=FakeRule(), local_rule=LocalRuleClient(), mllm=None,
-                        log=DecisionLog(tmp_path / "d.jsonl"), prepare_workers=workers)
-    await svc.warm_up(DecideRequest.model_validate_json(body("x", 0.0)).scene)
-    return svc, workers
-
-
-@contextlib.contextmanager
-def stopped(pid: int | None) -> Iterator[None]:
-    """The process `pid` stopped (SIGSTOP) inside the block, resumed after it."""
-    assert pid is not None
-    os.kill(pid, signal.SIGSTOP)
-    try:
-        yield
-    finally:
-        os.kill(pid, signal.SIGCONT)
-
-
 async def two_at_once(tmp_path: Path, settings: GatewaySettings
                       ) -> tuple[DecideService, Decided, Decided]:
     """Bodies "a" and "b" at the same time, to a service with one worker that holds one."""
-    workers = PrepareWorkers(1, limits=LIMITS, digest=True, max_held=1)
-    svc = DecideService(settings, rule=FakeRule(), local_rule=LocalRuleClient(), mllm=None,
-                        log=DecisionLog(tmp_path / "d.jsonl"), prepare_workers=workers)
-    await svc.warm_up(DecideRequest.model_validate_json(body("x", 0.0)).scene)
+    svc, _ = await one_worker_service(tmp_path, settings, max_held=1)
     first, second = await asyncio.gather(svc.decide_body(body("a", 1.0, ahead_m=12.0)),
                                          svc.decide_body(body("b", 1.0, ahead_m=12.0)))
     await svc.aclose()
