@@ -203,7 +203,12 @@ class GatewaySettings(BaseSettings):
         "(no client can evict another's streams)")
     max_timestamp_step_s: float = Field(
         10.0, gt=0, description="[s] a request may step its stream's clock forward by at "
-        "most this; more is a 422 (backward starts a new episode)")
+        "most this (from the furthest it went: this episode's or the previous one's); more is "
+        "a 422")
+    reorder_window_s: float = Field(
+        1.0, ge=0, description="[s] a request behind its stream's clock by at most this is "
+        "out of order (a later one overtook it): decided by the rules and the verdicts older "
+        "than it, the stream unchanged; further back starts a new episode")
     connections: ConnectionSettings = Field(
         default_factory=ConnectionSettings, description="connection hygiene: read timeouts, "
         "the connection cap, requests at once (services/common/server.py)")

@@ -160,7 +160,8 @@ class DecideService:
         self.streams = StreamTable(max_streams=settings.max_streams,
                                    idle_s=settings.stream_idle_s,
                                    window_frames=settings.window_frames,
-                                   spacing_s=settings.window_spacing_s, clock=clock)
+                                   spacing_s=settings.window_spacing_s,
+                                   reorder_window_s=settings.reorder_window_s, clock=clock)
         self.rule_breaker = CircuitBreaker(failures=settings.breaker_failures,
                                            reset_s=settings.breaker_reset_s, clock=clock)
         # (a lone client is an MllmClient: isinstance cannot test for a Protocol)
@@ -212,9 +213,11 @@ class DecideService:
           `max_streams_per_client` (its own streams expire after `stream_idle_s`), so that no
           client can evict another's from the table;
         - 422 (pydantic's ValidationError naming `timestamp`) when the request steps its
-          stream's clock forward by more than `max_timestamp_step_s`: one such request would
-          otherwise make every later one look like a new episode. Backward is allowed: it
-          starts a new episode."""
+          stream's clock forward by more than `max_timestamp_step_s` from the furthest it
+          went (`StreamState.clock`: a late request of the previous episode, decided after
+          its successors, may have begun this one): one such request would otherwise make
+          every later one look like a new episode. Backward is allowed: out of order within
+          `reorder_window_s`, else a new episode."""
         state = self.streams.peek(request.stream_id)
         if state is None:
             if client is not None and self.streams.owned_by(client) \
@@ -226,9 +229,10 @@ class DecideService:
         if state.owner != client:
             raise ServiceError(f"stream_id {request.stream_id!r} belongs to another client",
                                403)
-        if state.last_timestamp is None:
+        clock = state.clock()
+        if clock is None:
             return
-        step = request.timestamp - state.last_timestamp
+        step = request.timestamp - clock
         if step > self.settings.max_timestamp_step_s:
             raise ValidationError.from_exception_data("DecideRequest", [InitErrorDetails(
                 type=PydanticCustomError(
@@ -380,14 +384,16 @@ class DecideService:
         budget_ms = self._budget_ms(request)
         deadline = self._deadline(t0, budget_ms)
         state = self.streams.get(request.stream_id, owner=client)
-        state.observe(request.timestamp, request.frame)
-        state.note_rule(request.timestamp, rule)
-        path = await self._mllm_path(state, request, rule, deadline)
+        in_order = state.observe(request.timestamp, request.frame)
+        if in_order:
+            state.note_rule(request.timestamp, rule)
+        path = await self._mllm_path(state, request, rule, deadline, in_order=in_order)
         final, considered = arbitrate_with(rule, path.verdict, path.judging,
                                            config=self._arbitration)
         if considered is not path.verdict:
             path.verdict, path.verdict_replica = considered, path.judging_replica
-        state.last_action = final.action
+        if in_order:  # (a late request's answer is not the stream's latest)
+            state.last_action = final.action
 
         verdict = path.verdict if final.verdict_fresh else None
         fallback = rule_fallback or path.fallback
@@ -458,6 +464,8 @@ class DecideService:
         if not self.replicas:
             return False
         state = self.streams.peek(request.stream_id)
+        if state is not None and state.out_of_order(request.timestamp):
+            return False  # a late request: its stream's window has moved past it
         if state is None or (state.last_timestamp is not None
                              and request.timestamp < state.last_timestamp):
             return True  # a new stream or episode: its first frame
@@ -476,11 +484,19 @@ class DecideService:
                                                 self._arbitration)
 
     async def _mllm_path(self, state: StreamState, request: RequestHead, rule: RuleDecision,
-                         deadline: float) -> _MllmPath:
+                         deadline: float, *, in_order: bool = True) -> _MllmPath:
+        """The MLLM's part in a request: the call it sends or joins, if any, and the verdict
+        the arbitration gets. A request out of order (`in_order` false) calls nothing: the
+        stream's window and calls have moved on past it, and only a verdict over frames no
+        newer than it is fresh for it."""
         path = _MllmPath()
         task: asyncio.Task[MllmOutcome] | None = None
         if not self.replicas:
             path.call = "off"
+        elif not in_order:
+            path.call = "out_of_order"
+            if self._wanted(state, request.timestamp, rule):
+                path.fallback = FallbackReason.OUT_OF_ORDER
         elif not self._wanted(state, request.timestamp, rule):
             path.call = "not_due"
         elif state.busy():

@@ -4,8 +4,10 @@ stream silent for `idle_s` (wall clock) forgotten, at most `window_frames` frame
 Frames are subsampled on arrival: a frame is kept when it is at least `spacing_s` (stream
 clock) after the last kept one, and the newest frame is always held aside, so that the
 MLLM window (`StreamState.window()`) is the last `window_frames - 1` kept frames plus the
-newest, oldest first, about `window_span_s` wide. A stream whose timestamp goes backwards is
-a new episode: its frames, verdict and call times are dropped.
+newest, oldest first, about `window_span_s` wide. A request whose timestamp is behind the
+stream's by at most `reorder_window_s` is out of order (its stream's later request overtook it in
+the gateway, or on the network): it changes nothing. One further behind starts a new
+episode: the stream's frames, verdict and call times are dropped.
 """
 
 from __future__ import annotations
@@ -38,9 +40,11 @@ class CachedVerdict:
 class StreamState:
     window_frames: int
     spacing_s: float  # [s]
+    reorder_window_s: float = 0.0  # [s] a request behind its clock by at most this is late
     kept: deque[tuple[float, str]] = field(init=False)  # (timestamp [s], base64 frame)
     newest: tuple[float, str] | None = None
     last_timestamp: float | None = None  # [s] stream clock of the latest request
+    previous_end: float | None = None  # [s] last_timestamp when the latest episode began
     last_call: float | None = None  # [s] stream clock when the last MLLM call went out
     last_action: Action = Action.NORMAL  # the stream's latest answered (final) action
     worst_rule: tuple[float, RuleDecision] | None = None  # (timestamp, decision) since the
@@ -55,9 +59,13 @@ class StreamState:
     def __post_init__(self) -> None:
         self.kept = deque(maxlen=self.window_frames)
 
-    def observe(self, timestamp: float, frame: str | None) -> None:
-        """Take a request's timestamp and frame (restarting the episode if time went back)."""
+    def observe(self, timestamp: float, frame: str | None) -> bool:
+        """Take a request's timestamp and frame, restarting the episode if time went back by
+        more than `reorder_window_s`. False, and nothing taken, for a request out of order."""
+        if self.out_of_order(timestamp):
+            return False
         if self.last_timestamp is not None and timestamp < self.last_timestamp:
+            self.previous_end = self.last_timestamp
             self.kept.clear()
             self.newest = None
             self.last_call = None
@@ -67,12 +75,25 @@ class StreamState:
             self.worst_rule = None
             self.episode += 1
         self.last_timestamp = timestamp
-        if frame is None:
-            return
-        keep = self.keeps(timestamp)
-        self.newest = (timestamp, frame)
-        if keep:
-            self.kept.append(self.newest)
+        if frame is not None:
+            keep = self.keeps(timestamp)
+            self.newest = (timestamp, frame)
+            if keep:
+                self.kept.append(self.newest)
+        return True
+
+    def out_of_order(self, timestamp: float) -> bool:
+        """Whether a request at `timestamp` is behind the stream's clock, by `reorder_window_s` at
+        most: late, not a new episode."""
+        return self.last_timestamp is not None \
+            and 0 < self.last_timestamp - timestamp <= self.reorder_window_s
+
+    def clock(self) -> float | None:
+        """[s] the furthest the stream's clock has gone: its latest timestamp, or its previous
+        episode's when that ended later (a late request of it may have begun this one)."""
+        if self.previous_end is None or self.last_timestamp is None:
+            return self.last_timestamp
+        return max(self.last_timestamp, self.previous_end)
 
     def keeps(self, timestamp: float) -> bool:
         """Whether a frame at `timestamp` would be kept for the window (besides being the
@@ -124,12 +145,14 @@ class StreamTable:
     """stream_id -> StreamState, LRU-bounded with idle expiry; not thread-safe (one loop)."""
 
     def __init__(self, *, max_streams: int, idle_s: float, window_frames: int,
-                 spacing_s: float, clock: Callable[[], float] = time.monotonic) -> None:
+                 spacing_s: float, reorder_window_s: float = 0.0,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self._streams: OrderedDict[str, StreamState] = OrderedDict()
         self._max = max_streams
         self._idle_s = idle_s
         self._window_frames = window_frames
         self._spacing_s = spacing_s
+        self._reorder_window = reorder_window_s
         self._clock = clock
         self._owned: dict[str | None, int] = {}  # owner -> streams held
 
@@ -156,7 +179,8 @@ class StreamTable:
         self._expire(now)
         state = self._streams.get(stream_id)
         if state is None:
-            state = StreamState(self._window_frames, self._spacing_s, owner=owner)
+            state = StreamState(self._window_frames, self._spacing_s, self._reorder_window,
+                                owner=owner)
             self._streams[stream_id] = state
             self._owned[owner] = self._owned.get(owner, 0) + 1
             while len(self._streams) > self._max:

@@ -31,6 +31,7 @@ class FallbackReason(StrEnum):
     MLLM_TIMEOUT = "mllm_timeout"  # the call outlived its own deadline (mllm_deadline_ms)
     MLLM_ERROR = "mllm_error"  # the MLLM answered an error, or refused this input
     MLLM_UNAVAILABLE = "mllm_unavailable"  # not there (refused, 503), or its breaker is open
+    OUT_OF_ORDER = "out_of_order"  # behind its stream's clock: the MLLM is not asked for it
     RULE_SERVICE_UNAVAILABLE = "rule_service_unavailable"
 
 

@@ -174,8 +174,10 @@ def check_hung_answers(results: list[tuple[dict, float, float]],
     expected = assess(scene(15.0))
     for out, _, budget in results:
         # with a 20 ms budget on a loaded machine the rule service may get too little time
-        # too; then the in-process decision, equally right, and that reason
-        assert out["fallback_reason"] in ("mllm_pending", "rule_service_unavailable")
+        # too; then the in-process decision, equally right, and that reason; a stream's
+        # request overtaken by its next one (concurrent clients) is out of order
+        assert out["fallback_reason"] in ("mllm_pending", "rule_service_unavailable",
+                                          "out_of_order")
         assert (out["source"], out["action"], out["brake"]) == ("rule", expected.action, True)
         assert out["rule"]["time_to_collision"] == expected.time_to_collision
         # a request that waited for its call waited within its budget

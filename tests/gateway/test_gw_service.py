@@ -354,8 +354,67 @@ def test_wants_frame_names_the_frames_a_stream_would_use() -> None:
                 await svc.decide(request("car", t, frame=None))
         assert wanted == [0.0, 0.4, 0.8]
         assert len(svc.streams.peek("car").kept) == 3
-        assert svc.wants_frame(request("car", 0.1, frame=None), hazard)  # the MLLM is due
+        assert svc.wants_frame(request("car", 1.0, frame=None), hazard)  # the MLLM is due
+        assert not svc.wants_frame(request("car", 0.1, frame=None), hazard)  # out of order
         assert svc.wants_frame(request("car", 2.5, frame=None), calm)  # the interval is due
+        await svc.aclose()
+    run(body)
+
+
+def test_a_request_out_of_order_is_decided_without_a_call_and_changes_no_state(
+        tmp_path: Path) -> None:
+    """A stream's older request decided after a newer one (two in flight, the older one
+    slower): the rules decide it, with a verdict only from a window no newer than it; the
+    stream keeps its clock, window, latest action and calls."""
+    async def body() -> None:
+        mllm, rule = FakeMllm("early_warning", p=0.35), FakeRule()
+        log = DecisionLog(tmp_path / "d.jsonl")
+        svc = service(rule=rule, mllm=mllm, log=log)
+        for i in range(28):  # 0.0 .. 2.7 at 10 Hz: calls at 0.0 and 2.5
+            await svc.decide(request("car", i * 0.1))
+        state = svc.streams.peek("car")
+        assert state is not None and len(mllm.requests) == 2
+        before = (state.episode, state.last_timestamp, state.window(), state.last_call,
+                  state.last_action, state.verdict)
+        late = await svc.decide(request("car", 2.65))  # after the 2.5 window: fresh for it
+        assert (late.source, late.mllm_age_s) == (Source.MLLM_CACHED, 0.15)
+        older = await svc.decide(request("car", 2.3))  # before it: only the rules
+        assert (older.source, older.action, older.mllm) == (Source.RULE, "normal", None)
+        assert late.fallback_reason is older.fallback_reason is None  # no call was due
+        rule.decision = rule_decision("emergency_braking", 1.5)  # a call would be wanted
+        braking = await svc.decide(request("car", 2.4))
+        assert (braking.source, braking.action, braking.fallback_reason) == (
+            Source.RULE, "emergency_braking", FallbackReason.OUT_OF_ORDER)
+        assert len(mllm.requests) == 2
+        assert (state.episode, state.last_timestamp, state.window(), state.last_call,
+                state.last_action, state.verdict) == before
+        rule.decision = rule_decision("normal")
+        await svc.decide(request("car", 1.6))  # 1.1 s behind: a new episode
+        assert state.episode == before[0] + 1
+        await svc.aclose()
+        log.close()
+        calls = [(r["timestamp"], r["mllm_call"]) for r in read_log(tmp_path / "d.jsonl")]
+        assert calls[-4:] == [(2.65, "out_of_order"), (2.3, "out_of_order"),
+                              (2.4, "out_of_order"), (1.6, "sent")]
+    run(body)
+
+
+def test_a_late_request_that_began_an_episode_does_not_lock_the_stream_out() -> None:
+    """A request decided seconds after its stream's newer ones starts a new episode; the
+    stream's next request steps forward from the furthest its clock went, not 422."""
+    from pydantic import ValidationError
+
+    async def body() -> None:
+        svc = service(max_timestamp_step_s=10.0)
+        for i in range(5):
+            await svc.decide(request("car", 20.0 + i * 0.1))
+        await svc.decide(request("car", 5.0))  # 15.4 s late: a new episode
+        state = svc.streams.peek("car")
+        assert state is not None and state.episode == 1
+        out = await svc.decide(request("car", 20.5))
+        assert out.action == "normal" and state.last_timestamp == 20.5
+        with pytest.raises(ValidationError):  # the step is still bounded
+            await svc.decide(request("car", 20.5 + 10.001))
         await svc.aclose()
     run(body)
 

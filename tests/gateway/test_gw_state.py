@@ -77,6 +77,24 @@ def test_time_going_back_starts_a_new_episode() -> None:
     assert state.window() == (["b"], 0.0)
 
 
+def test_a_request_behind_by_at_most_the_reorder_window_changes_nothing() -> None:
+    state = StreamState(window_frames=5, spacing_s=0.4, reorder_window_s=1.0)
+    for i in range(11):  # 0.0 .. 5.0 at 2 Hz
+        assert state.observe(i * 0.5, f"f{i}")
+    state.last_call = 4.0
+    state.verdict = CachedVerdict(infer_response("normal"), 4.0, Action.NORMAL)
+    window = state.window()
+    assert state.out_of_order(4.0) and not state.out_of_order(5.0)
+    assert not state.observe(4.0, "late")  # 1 s behind: late, not a new episode
+    assert (state.episode, state.last_timestamp, state.last_call) == (0, 5.0, 4.0)
+    assert state.window() == window and state.verdict is not None
+    assert state.clock() == 5.0
+    assert state.observe(3.9, "b")  # 1.1 s behind: a new episode
+    assert state.episode == 1 and state.verdict is None and state.window() == (["b"], 3.9)
+    assert state.clock() == 5.0  # the previous episode went further
+    assert state.observe(5.2, "c") and state.clock() == 5.2
+
+
 def test_breaker_opens_half_opens_and_closes() -> None:
     clock = Clock()
     breaker = CircuitBreaker(failures=3, reset_s=5.0, clock=clock)
