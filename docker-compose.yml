@@ -33,7 +33,10 @@
 # 110 against the default 1024 of the rule service and the gateway (cgroup cpu.shares: the
 # weight of niceness 10), so that on a shared CPU its seconds of compute do not starve the
 # millisecond path, and its threads run at SCHED_IDLE (DUAL_AEB_MLLM_CPU_IDLE, as
-# `dual-aeb up --mllm-cpu-idle`): a woken rule-path thread preempts them at once.
+# `dual-aeb up --mllm-cpu-idle`). Each container is a cgroup, weighed before its threads:
+# a rule-path thread waking on a CPU the MLLM holds gets it at the scheduler's next tick,
+# not at once as inside one session under `dual-aeb up` (docs/gateway.md, "CPU priorities
+# hold within a session").
 
 x-healthcheck: &healthcheck
   interval: 10s

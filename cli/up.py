@@ -11,7 +11,8 @@ The gateway runs with `--prepare-workers` (2): processes of its own that parse e
 and make its rule decision (`gateway.prepare_workers`), so the rule service, still up for
 clients of its own, is not called on the decide path.
 
-Each runs as a direct child process (`dual-aeb serve ...`, in its own session); this waits
+Each runs as a direct child process (`dual-aeb serve ...`, in `up`'s session, in a process
+group of its own); this waits
 until all three answer /readyz, prints their URLs and a curl example, then supervises them
 until Ctrl-C or SIGTERM, which stop them (gateway first, rule service last), each with
 SIGTERM, then SIGKILL after `--grace-s`.
@@ -34,10 +35,12 @@ before it is restarted. `up` watches exits, not health: a child that hangs is no
 
 The MLLM service runs `--mllm-nice` (10) steps below the others' CPU priority: on one
 machine's shared CPU its seconds of compute must not starve the rule service and the
-gateway, whose answers are due within milliseconds. Each child has a session of its own, so
-where the kernel groups CPU time by session (autogroup) the child's session is lowered too.
-Its threads also run at SCHED_IDLE (`--mllm-cpu-idle`, on by default): any other process
-that wakes on their CPU preempts them at once, where niceness alone lets them finish a slice.
+gateway, whose answers are due within milliseconds. Its threads also run at SCHED_IDLE
+(`--mllm-cpu-idle`, on by default): any other process that wakes on their CPU preempts them
+at once, where niceness alone lets them finish a slice. Both hold because the children
+share `up`'s session: the kernel weighs sessions (autogroups) against each other before
+their threads, and across sessions an idle thread yields only at the next tick
+(`services/common/cpu.py`).
 """
 
 from __future__ import annotations
@@ -58,7 +61,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
-from services.common.cpu import lower_priority
 from services.rule_aeb.config import RuleConfig
 
 __all__ = ["CURL_BODY", "MLLM_NICE", "RESTART_INITIAL_S", "RESTART_MAX_S", "RESTART_RESET_S",
@@ -384,23 +386,23 @@ class Supervisor:
 
 
 def child_setup(nice: int) -> None:  # pragma: no cover - in the child, fork to exec
-    """Die with the parent (Linux), then lower the CPU priority by `nice` steps, the
-    child's session with it (`lower_priority`)."""
+    """Die with the parent (Linux), then lower the CPU priority by `nice` steps."""
     if sys.platform.startswith("linux"):
         import ctypes
 
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG: die with `up`, even after kill -9
-    lower_priority(nice)  # before exec: every thread the service starts inherits it
+    os.nice(nice)  # before exec: every thread the service starts inherits it
 
 
 def spawn(command: list[str], *, nice: int = 0) -> subprocess.Popen:
-    """Start one child: in its own session (a terminal's Ctrl-C reaches only `up`, which
-    stops each child once; its process group is its own to kill), dying with `up`, `nice`
-    steps below `up`'s CPU priority. PR_SET_PDEATHSIG follows the spawning thread, so `up`
-    spawns from its main thread only."""
+    """Start one child: in `up`'s session (so that the kernel ranks it by its own
+    niceness and policy against the others, `services/common/cpu.py`), in a process group
+    of its own (a terminal's Ctrl-C reaches only `up`, which stops each child once; the
+    group is the child's to kill), dying with `up`, `nice` steps below `up`'s CPU priority.
+    PR_SET_PDEATHSIG follows the spawning thread, so `up` spawns from its main thread only."""
     return subprocess.Popen(command, preexec_fn=functools.partial(child_setup, nice),
-                            start_new_session=True, env={**os.environ})
+                            process_group=0, env={**os.environ})
 
 
 def _spawn_spec(spec: ChildSpec) -> subprocess.Popen:
@@ -408,7 +410,7 @@ def _spawn_spec(spec: ChildSpec) -> subprocess.Popen:
 
 
 def _reap_group(proc: Proc) -> None:
-    """SIGKILL what is left of a dead child's process group (its session, see `spawn`)."""
+    """SIGKILL what is left of a dead child's process group (see `spawn`)."""
     with contextlib.suppress(ProcessLookupError, PermissionError):
         os.killpg(proc.pid, signal.SIGKILL)
 

@@ -123,9 +123,8 @@ class GatewaySettings(BaseSettings):
         "rule service is not called; 0: the loop parses and the rule service decides")
     prepare_workers_nice: int = Field(
         5, ge=0, le=19, description="with prepare_workers: how many steps below the gateway's "
-        "CPU priority they run (their sessions too, services.common.cpu.lower_priority), so "
-        "that the event loop, which answers and sheds, is not starved by the work it hands "
-        "out")
+        "CPU priority they run (in its session: services/common/cpu.py), so that the event "
+        "loop, which answers and sheds, is not starved by the work it hands out")
     loop_prepare_share: float = Field(
         0.0, ge=0, le=1, description="with prepare_workers: the most of its time (over the "
         "last LOOP_SHARE_WINDOW_S) the event loop spends preparing bodies itself; past it, a "

@@ -17,12 +17,12 @@ loop only moves bytes.
 
 Each worker is `python -m gateway.prepare_workers` on one end of a socketpair (inheriting the
 environment, so the rule core reads the rule service's `DUAL_AEB_RULE_CORE__*` settings), in
-a session of its own: Linux shares CPU time between sessions first (autogroups), and a
-worker that sleeps between bodies, inside the gateway's session, would get that session's
-share only on the CPU where the session has been busy, against an MLLM computing steadily
-in its own. Workers run `nice` steps below the gateway (their sessions too): under overload
-the loop, which answers every request and sheds what cannot be prepared in time, must not
-wait for the CPU behind the work it hands out.
+the gateway's session (where the kernel ranks it against the gateway and an MLLM of the same
+deployment by niceness and policy, `services/common/cpu.py`) and a process group of its own
+(a terminal's Ctrl-C reaches the gateway, which closes the workers' sockets). Workers run
+`nice` steps below the gateway: under overload the loop, which answers every request and
+sheds what cannot be prepared in time, must not wait for the CPU behind the work it hands
+out.
 
 The loop sends each body with its length and the time (`time.monotonic`, the same clock in
 every process) after which the worker could no longer answer it in time (the end of the
@@ -63,7 +63,6 @@ from pathlib import Path
 from typing import Any
 
 from proto import Limits
-from services.common.cpu import lower_priority
 
 from .prepare import Prepared, prepare
 
@@ -169,7 +168,7 @@ class _Worker:
             self._proc = subprocess.Popen(
                 [sys.executable, "-m", "gateway.prepare_workers", "--fd", str(child.fileno()),
                  *self._argv], pass_fds=(child.fileno(),), stdin=subprocess.DEVNULL,
-                env={**os.environ, "PYTHONPATH": path}, start_new_session=True)
+                env={**os.environ, "PYTHONPATH": path}, process_group=0)
         except BaseException:
             parent.close()
             raise
@@ -420,10 +419,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--limits", required=True, help="proto.Limits as JSON")
     parser.add_argument("--digest", action="store_true", help="hash the inputs for the log")
     parser.add_argument("--nice", type=int, default=0,
-                        help="steps below the gateway's CPU priority, its session's too")
+                        help="steps below the gateway's CPU priority")
     args = parser.parse_args(argv)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C stops the gateway; we follow it
-    lower_priority(args.nice)
+    os.nice(args.nice)
     sock = socket.socket(fileno=args.fd)
     with contextlib.suppress(BrokenPipeError, ConnectionResetError), sock:
         _serve(sock, Limits.model_validate_json(args.limits), args.digest)

@@ -49,8 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "mllm`, its default model on this machine; fake: gateway.fakes "
                         "answering after --fake-mllm-delay-s; none: the rule path only)")
     target.add_argument("--mllm-nice", type=niceness_value, default=MLLM_NICE,
-                        help="with --start-stack: the MLLM services' niceness (and their "
-                        "sessions'), as `dual-aeb up --mllm-nice`")
+                        help="with --start-stack: the MLLM services' niceness, in the stack's "
+                        "one session, as `dual-aeb up --mllm-nice`")
     target.add_argument("--mllm-cpu-idle", action=argparse.BooleanOptionalAction, default=True,
                         help="with --start-stack: the embedded MLLM's threads at SCHED_IDLE, as "
                         "`dual-aeb up --mllm-cpu-idle`")

@@ -170,7 +170,7 @@ def start_stack(log_dir: Path, *, mllm: str, profile: str | None, fake_delay_s: 
                 stack.procs[name] = subprocess.Popen(
                     [sys.executable, "-m", *command], env=env, stdout=log,
                     stderr=subprocess.STDOUT, preexec_fn=partial(child_setup, nice),
-                    start_new_session=True)
+                    process_group=0)  # the load test's session, as `dual-aeb up`'s children
         ready([name for name, _, _ in plan])
     except BaseException:
         stack.stop()

@@ -145,8 +145,10 @@ def test_workers_prepare_as_the_loop_does_in_processes_of_their_own() -> None:
         await workers.start(body("warm-up", 0.0))
         pids = workers.pids
         assert workers.running == 2 and len(set(pids)) == 2 and os.getpid() not in pids
-        # each in a session (an autogroup) of its own, not sharing the gateway's CPU share
-        assert [os.getsid(pid) for pid in pids] == pids  # type: ignore[arg-type]
+        # in the gateway's session (ranked against it by niceness and policy), each in a
+        # process group of its own (a terminal's Ctrl-C does not reach them)
+        assert {os.getsid(pid) for pid in pids} == {os.getsid(0)}  # type: ignore[arg-type]
+        assert [os.getpgid(pid) for pid in pids] == pids  # type: ignore[arg-type]
         bodies = [body(f"s{i}", float(i), ahead_m=None if i % 3 == 0 else 8.0 + 4 * i)
                   for i in range(8)]
         got = await asyncio.gather(*(workers.prepare(b, timeout_s=30.0) for b in bodies))
@@ -347,9 +349,9 @@ def test_the_service_decides_bodies_with_its_workers_and_falls_back_in_the_loop(
     run(main)
 
 
-def test_workers_run_their_niceness_below_the_gateway_sessions_too() -> None:
-    """`nice` steps below this process, and their sessions (Linux autogroups) at it too,
-    where the kernel has them: else the session's weight alone would rank them."""
+def test_workers_run_their_niceness_below_the_gateway() -> None:
+    """`nice` steps below this process, in its session and so its scheduling group (Linux
+    autogroup), where that niceness is what ranks them against the gateway."""
     async def main() -> None:
         own = os.getpriority(os.PRIO_PROCESS, 0)
         async with started(1, nice=3) as workers:
@@ -358,7 +360,7 @@ def test_workers_run_their_niceness_below_the_gateway_sessions_too() -> None:
             assert os.getpriority(os.PRIO_PROCESS, pid) == min(19, own + 3)
             group = Path(f"/proc/{pid}/autogroup")
             if group.exists():
-                assert group.read_text().split()[-1] == str(min(19, own + 3))
+                assert group.read_text() == Path("/proc/self/autogroup").read_text()
             assert await workers.prepare(body("car", 1.0), timeout_s=30.0) is not None
     run(main)
 

@@ -176,52 +176,25 @@ def test_up_lowers_the_mllm_services_cpu_priority_only() -> None:
         child = up.spawn([sys.executable, "-c", "import time; time.sleep(30)"], nice=nice)
         try:
             assert os.getpriority(os.PRIO_PROCESS, child.pid) == min(19, own + nice)
-            if os.path.exists("/proc/self/autogroup"):
-                assert_session_niceness(child.pid, min(19, own + nice))
+            # in up's session (so its scheduling group: the niceness ranks it against the
+            # other children), in a process group of its own
+            assert (os.getsid(child.pid), os.getpgid(child.pid)) == (os.getsid(0), child.pid)
         finally:
             child.kill()
             child.wait()
 
 
-def assert_session_niceness(pid: int, want: int) -> None:
-    """With autogroup scheduling a child in a session of its own is ranked by its session's
-    niceness (its own alone would leave it an equal share beside the other services): the
-    child is in a session other than ours, at niceness `want`."""
-    deadline = time.monotonic() + 5
-    while True:  # the child writes its session's niceness before it execs
-        group = autogroup(pid)
-        if group[1] == want or time.monotonic() > deadline:
-            break
-        time.sleep(0.02)
-    assert group[0] != autogroup("self")[0]
-    assert group[1] == want
-
-
-def autogroup(pid: int | str) -> tuple[str, int]:
-    """A process's autogroup as (name, niceness). The kernel prints nothing for a process in
-    the root group (one whose session predates autogroup, as in some containers): ("", 0)."""
-    fields = Path(f"/proc/{pid}/autogroup").read_text().split()
-    return (fields[0], int(fields[-1])) if fields else ("", 0)
-
-
-@pytest.mark.skipif(not os.path.exists("/proc/self/autogroup"),
-                    reason="the kernel has no autogroup scheduling")
-def test_under_a_niced_up_every_childs_session_follows_its_niceness() -> None:
-    """`nice -n 3 dual-aeb up`: the rule service and gateway sessions at 3, the MLLM's at 13,
-    so that the MLLM stays `--mllm-nice` steps below them (a new session starts at 0)."""
+def test_under_a_niced_up_every_child_keeps_its_steps_below() -> None:
+    """`nice -n 3 dual-aeb up`: the rule service and gateway at 3, the MLLM at 13, all in
+    up's session: the MLLM stays `--mllm-nice` steps below them."""
     script = (
-        "import os, sys, time\n"
+        "import os, sys\n"
         "from cli import up\n"
         "kids = [up.spawn([sys.executable, '-c', 'import time; time.sleep(30)'], nice=n)\n"
         "        for n in (0, 10)]\n"
         "try:\n"
-        "    for _ in range(100):\n"
-        "        groups = [open(f'/proc/{k.pid}/autogroup').read().split()[-1] for k in kids]\n"
-        "        nices = [str(os.getpriority(os.PRIO_PROCESS, k.pid)) for k in kids]\n"
-        "        if groups == nices:\n"
-        "            break\n"
-        "        time.sleep(0.05)\n"
-        "    print(' '.join(nices), ' '.join(groups))\n"
+        "    print(*[os.getpriority(os.PRIO_PROCESS, k.pid) for k in kids],\n"
+        "          *[os.getsid(k.pid) == os.getsid(0) for k in kids])\n"
         "finally:\n"
         "    for k in kids:\n"
         "        k.kill()\n"
@@ -231,9 +204,8 @@ def test_under_a_niced_up_every_childs_session_follows_its_niceness() -> None:
                           text=True, timeout=60, preexec_fn=lambda: os.nice(3),
                           env={**os.environ, "PYTHONPATH": str(REPO)})
     assert done.returncode == 0, done.stderr
-    nices, groups = done.stdout.split()[:2], done.stdout.split()[2:]
-    assert nices == [str(min(19, own + 3)), str(min(19, own + 13))]
-    assert groups == nices, done.stderr
+    assert done.stdout.split() == [str(min(19, own + 3)), str(min(19, own + 13)), "True",
+                                   "True"]
 
 
 def test_up_passes_the_rule_workers_through() -> None:
