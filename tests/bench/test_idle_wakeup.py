@@ -1,0 +1,29 @@
+"""`bench.idle_wakeup`: one row per arm, and no spinner left behind."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+
+import pytest
+
+from bench import idle_wakeup
+
+
+def spinners() -> list[str]:
+    done = subprocess.run(["pgrep", "-f", "os.SCHED_IDLE"], capture_output=True, text=True)
+    return [pid for pid in done.stdout.split() if int(pid) != os.getpid()]
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="Linux's SCHED_IDLE")
+def test_each_arm_is_a_row_and_its_spinners_are_gone(capsys: pytest.CaptureFixture) -> None:
+    before = spinners()
+    assert idle_wakeup.main(["--wakes", "10", "--repeats", "1", "--period-ms", "2"]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ")]
+    assert [row.split(" | ")[0][2:] for row in rows[1:]] == list(idle_wakeup.ARMS)
+    assert spinners() == before
+
+
+def test_lateness_is_measured_from_the_schedule() -> None:
+    late = idle_wakeup._lateness_ms(0.002, 0.0005, 20)
+    assert late.shape == (20,) and (late > -0.1).all()
