@@ -386,7 +386,10 @@ class Supervisor:
 
 
 def child_setup(nice: int) -> None:  # pragma: no cover - in the child, fork to exec
-    """Die with the parent (Linux), then lower the CPU priority by `nice` steps."""
+    """Die with the parent (Linux), write to `up`'s terminal from a process group of its
+    own even under `stty tostop` (SIGTTOU ignored: else its first log line stops it), then
+    lower the CPU priority by `nice` steps."""
+    signal.signal(signal.SIGTTOU, signal.SIG_IGN)  # (kept across exec)
     if sys.platform.startswith("linux"):
         import ctypes
 

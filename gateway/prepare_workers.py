@@ -422,6 +422,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="steps below the gateway's CPU priority")
     args = parser.parse_args(argv)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C stops the gateway; we follow it
+    signal.signal(signal.SIGTTOU, signal.SIG_IGN)  # a background group may write the terminal
     os.nice(args.nice)
     sock = socket.socket(fileno=args.fd)
     with contextlib.suppress(BrokenPipeError, ConnectionResetError), sock:

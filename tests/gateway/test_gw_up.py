@@ -177,11 +177,22 @@ def test_up_lowers_the_mllm_services_cpu_priority_only() -> None:
         try:
             assert os.getpriority(os.PRIO_PROCESS, child.pid) == min(19, own + nice)
             # in up's session (so its scheduling group: the niceness ranks it against the
-            # other children), in a process group of its own
+            # other children), in a process group of its own, which may write to up's
+            # terminal under `stty tostop` (SIGTTOU ignored)
             assert (os.getsid(child.pid), os.getpgid(child.pid)) == (os.getsid(0), child.pid)
+            assert signal.SIGTTOU in ignored_signals(child.pid)
         finally:
             child.kill()
             child.wait()
+
+
+def ignored_signals(pid: int) -> set[int]:
+    """The signals a process ignores (/proc/PID/status `SigIgn`, a hex mask)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("SigIgn:"):
+            mask = int(line.split()[1], 16)
+            return {n for n in range(1, 64) if mask >> (n - 1) & 1}
+    return set()
 
 
 def test_under_a_niced_up_every_child_keeps_its_steps_below() -> None:
