@@ -23,6 +23,7 @@ import time
 
 import numpy as np
 
+from bench.prepare_gaps import spin
 from bench.rule_latency import machine
 
 __all__ = ["ARMS", "main"]
@@ -33,11 +34,6 @@ _SPIN = ("import os\n"
          "os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))\n"
          "while True:\n"
          "    pass\n")
-
-
-def _spin_until(end: float) -> None:
-    while time.perf_counter() < end:
-        pass
 
 
 def _lateness_ms(period_s: float, work_s: float, wakes: int) -> np.ndarray:
@@ -51,7 +47,7 @@ def _lateness_ms(period_s: float, work_s: float, wakes: int) -> np.ndarray:
             time.sleep(left)
         woke = time.perf_counter()
         late[k] = (woke - due) * 1e3
-        _spin_until(woke + work_s)
+        spin(work_s)
     return late
 
 

@@ -23,10 +23,11 @@ from collections.abc import Callable
 from bench.request_cost import KINDS, _bodies
 from bench.rule_latency import machine
 
-__all__ = ["main"]
+__all__ = ["main", "spin"]
 
 
-def _spin(seconds: float) -> None:
+def spin(seconds: float) -> None:
+    """Hold the CPU in Python for `seconds`."""
     end = time.perf_counter() + seconds
     while time.perf_counter() < end:
         pass
@@ -73,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     gaps = [float(g) / 1e3 for g in args.gaps_ms.split(",")]
     rows = [("back to back", 0.0, time.sleep)] + [
         (f"{how} {gap * 1e3:g} ms", gap, wait) for gap in gaps if gap
-        for how, wait in (("sleep", time.sleep), ("spin", _spin))]
+        for how, wait in (("sleep", time.sleep), ("spin", spin))]
     results: dict[str, list[float]] = {name: [] for name, _, _ in rows}
     for _ in range(args.repeats):
         for name, gap, wait in rows:

@@ -5,8 +5,8 @@ Frames are subsampled on arrival: a frame is kept when it is at least `spacing_s
 clock) after the last kept one, and the newest frame is always held aside, so that the
 MLLM window (`StreamState.window()`) is the last `window_frames - 1` kept frames plus the
 newest, oldest first, about `window_span_s` wide. A request whose timestamp is behind the
-stream's by at most `reorder_window_s` is out of order (its stream's later request overtook it in
-the gateway, or on the network): it changes nothing. One further behind starts a new
+stream's by at most `reorder_window_s` is out of order (its stream's later request overtook
+it in the gateway, or on the network): it changes nothing. One further behind starts a new
 episode: the stream's frames, verdict and call times are dropped.
 """
 
@@ -83,8 +83,8 @@ class StreamState:
         return True
 
     def out_of_order(self, timestamp: float) -> bool:
-        """Whether a request at `timestamp` is behind the stream's clock, by `reorder_window_s` at
-        most: late, not a new episode."""
+        """Whether a request at `timestamp` is behind the stream's clock, by at most
+        `reorder_window_s`: late, not a new episode."""
         return self.last_timestamp is not None \
             and 0 < self.last_timestamp - timestamp <= self.reorder_window_s
 
@@ -152,7 +152,7 @@ class StreamTable:
         self._idle_s = idle_s
         self._window_frames = window_frames
         self._spacing_s = spacing_s
-        self._reorder_window = reorder_window_s
+        self._reorder_window_s = reorder_window_s
         self._clock = clock
         self._owned: dict[str | None, int] = {}  # owner -> streams held
 
@@ -179,7 +179,7 @@ class StreamTable:
         self._expire(now)
         state = self._streams.get(stream_id)
         if state is None:
-            state = StreamState(self._window_frames, self._spacing_s, self._reorder_window,
+            state = StreamState(self._window_frames, self._spacing_s, self._reorder_window_s,
                                 owner=owner)
             self._streams[stream_id] = state
             self._owned[owner] = self._owned.get(owner, 0) + 1

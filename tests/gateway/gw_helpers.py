@@ -207,3 +207,12 @@ class Cluster:
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
+
+
+def ignored_signals(pid: int) -> set[int]:
+    """The signals a process ignores (/proc/PID/status `SigIgn`, a hex mask)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("SigIgn:"):
+            mask = int(line.split()[1], 16)
+            return {n for n in range(1, 64) if mask >> (n - 1) & 1}
+    return set()

@@ -16,7 +16,7 @@ from typing import Any
 
 import httpx
 import pytest
-from gw_helpers import FRAME, FakeRule, decide_body, free_port, live
+from gw_helpers import FRAME, FakeRule, decide_body, free_port, ignored_signals, live
 
 from gateway import prepare_workers
 from gateway.clients import LocalRuleClient
@@ -363,10 +363,7 @@ def test_workers_run_their_niceness_below_the_gateway() -> None:
                 assert group.read_text() == Path("/proc/self/autogroup").read_text()
             # a process group of its own may write to the gateway's terminal (SIGTTOU
             # ignored, else `stty tostop` would stop it at its first line on stderr)
-            status = Path(f"/proc/{pid}/status").read_text()
-            ignored = int(next(line for line in status.splitlines()
-                               if line.startswith("SigIgn:")).split()[1], 16)
-            assert ignored >> (signal.SIGTTOU - 1) & 1
+            assert signal.SIGTTOU in ignored_signals(pid)
             assert await workers.prepare(body("car", 1.0), timeout_s=30.0) is not None
     run(main)
 

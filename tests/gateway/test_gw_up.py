@@ -14,7 +14,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from gw_helpers import REPO, free_port, wait_ready
+from gw_helpers import REPO, free_port, ignored_signals, wait_ready
 
 from cli.up import CURL_BODY
 
@@ -184,15 +184,6 @@ def test_up_lowers_the_mllm_services_cpu_priority_only() -> None:
         finally:
             child.kill()
             child.wait()
-
-
-def ignored_signals(pid: int) -> set[int]:
-    """The signals a process ignores (/proc/PID/status `SigIgn`, a hex mask)."""
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("SigIgn:"):
-            mask = int(line.split()[1], 16)
-            return {n for n in range(1, 64) if mask >> (n - 1) & 1}
-    return set()
 
 
 def test_under_a_niced_up_every_child_keeps_its_steps_below() -> None:
