@@ -35,12 +35,13 @@ from .agents import AgentRollout, AgentTable, StateIdx, reach_bounds
 from .arrays import as_complex, frozen, windows
 from .config import RuleConfig
 from .ego import EgoRollout
-from .geometry import PoseIdx, bounds, box_corners, boxes_overlap, overlap_in_frame
+from .geometry import PoseIdx, bounds, box_corners, overlap_in_frame
 
 __all__ = ["EgoSweep", "Triggers", "evaluate_triggers", "n_offsets", "nearby_agents",
            "sweep_ego"]
 
 _REFINE_SAMPLES = 16  # contact time resolution within a step: dt / 16
+_REFINE_FRACTIONS = frozen(np.arange(1, _REFINE_SAMPLES + 1) / _REFINE_SAMPLES)[0]
 TOUCH = 1e-8  # [m] slack of the pre-filters, above the separating-axis test's 1e-9 tolerance
 
 
@@ -81,15 +82,24 @@ def _from_behind(ego_pose: Sequence[float], agent_xy: np.ndarray, rear_angle: fl
 def _refine(ego: EgoRollout, agents: AgentRollout, agent_idcs: np.ndarray, step: int
             ) -> np.ndarray:
     """Contact times in (t_{step-1}, t_step]: the first of `_REFINE_SAMPLES` sub-steps whose
-    linearly interpolated poses overlap, all tested in one batch."""
-    frac = np.arange(1, _REFINE_SAMPLES + 1) / _REFINE_SAMPLES  # (r,)
+    linearly interpolated poses overlap, all tested in one batch in the frames of the ego's
+    sub-step poses (`overlap_in_frame`, as `boxes_overlap` would from the world poses)."""
+    frac = _REFINE_FRACTIONS  # (r,)
     e0, e1 = ego.poses[step - 1], ego.poses[step]
-    e_sub = e0 + frac[:, None] * (e1 - e0)  # (r, 3)
-    poses = agents.poses[agent_idcs]  # (m, n_times, 3)
-    a0, a1 = poses[:, step - 1], poses[:, step]
-    a_sub = a0[:, None] + frac[None, :, None] * (a1 - a0)[:, None]  # (m, r, 3)
-    overlap_mask = boxes_overlap(e_sub[None], ego.length, ego.width, a_sub,
-                                 agents.length[agent_idcs, None], agents.width[agent_idcs, None])
+    e_x, e_y, e_h = (e0[:, None] + frac * (e1 - e0)[:, None])  # (3, r) by PoseIdx
+    where = agents.where[step - 1:step + 1, agent_idcs]  # (2, m) complex: the steps' ends
+    heading = agents.heading[step - 1:step + 1, agent_idcs]  # (2, m)
+    # each agent's sub-step poses, (m, r): the pose at step - 1, plus frac of the step
+    a_x = where.real[0, :, None] + frac * (where.real[1] - where.real[0])[:, None]
+    a_y = where.imag[0, :, None] + frac * (where.imag[1] - where.imag[0])[:, None]
+    a_h = heading[0, :, None] + frac * (heading[1] - heading[0])[:, None]
+    gap = np.empty(a_x.shape, dtype=np.complex128)
+    gap.real, gap.imag = a_x - e_x, a_y - e_y
+    half_b = 0.5 * agents.length[agent_idcs] + 0.5j * agents.width[agent_idcs]  # (m,)
+    overlap_mask = overlap_in_frame(
+        (gap * np.exp(-1j * e_h)).ravel(), np.exp(1j * (a_h - e_h)).ravel(),
+        0.5 * ego.length + 0.5j * ego.width, np.repeat(half_b, len(frac))
+    ).reshape(a_x.shape)
     overlap_mask[:, -1] = True  # the step itself overlaps
     first_sub = overlap_mask.argmax(axis=1)  # (m,)
     return ego.times[step - 1] + frac[first_sub] * (ego.times[step] - ego.times[step - 1])
@@ -259,7 +269,8 @@ def evaluate_triggers(ego: EgoRollout, sweep: EgoSweep, agents: AgentRollout,
     if area is not None and ttc_mask.any():
         # TTC_t ignores agents that never touch the drivable area
         offroad_mask = np.zeros(n_agents, dtype=bool)
-        ttc_agent_idcs = np.unique(agent_idcs[ttc_mask])
+        offroad_mask[agent_idcs[ttc_mask]] = True  # the agents with a TTC hit, ascending:
+        ttc_agent_idcs = offroad_mask.nonzero()[0]  # a mask, not a sort (np.unique)
         offroad_mask[ttc_agent_idcs] = _offroad(agents, ttc_agent_idcs, area)
         ttc_mask &= ~offroad_mask[agent_idcs]
     # the smallest offset per (agent, step); where C_t holds TTC_t is 0, and C_t covers it
