@@ -269,8 +269,8 @@ def evaluate_triggers(ego: EgoRollout, sweep: EgoSweep, agents: AgentRollout,
     if area is not None and ttc_mask.any():
         # TTC_t ignores agents that never touch the drivable area
         offroad_mask = np.zeros(n_agents, dtype=bool)
-        offroad_mask[agent_idcs[ttc_mask]] = True  # the agents with a TTC hit, ascending:
-        ttc_agent_idcs = offroad_mask.nonzero()[0]  # a mask, not a sort (np.unique)
+        offroad_mask[agent_idcs[ttc_mask]] = True  # marks the agents with a TTC hit,
+        ttc_agent_idcs = offroad_mask.nonzero()[0]  # listed ascending, then their verdicts:
         offroad_mask[ttc_agent_idcs] = _offroad(agents, ttc_agent_idcs, area)
         ttc_mask &= ~offroad_mask[agent_idcs]
     # the smallest offset per (agent, step); where C_t holds TTC_t is 0, and C_t covers it
