@@ -323,8 +323,27 @@ def _run_count(n: int, args: argparse.Namespace, urls: dict, pids: dict, scenery
                          "warmup": int(sum((t < args.warmup_s).sum() for t in load.times))},
             "stream_ids": f"lt-{run_id}-0 .. lt-{run_id}-{n - 1}", "client": client,
             "kinds": stats.summary(), "warmup": warmup.summary()["all"],
+            "by_stream": _by_stream(streams, load.times, stats.by_stream, args),
             "services": services, "mllm_replicas": mllm_replicas(services, replicas),
             "host": host_summary(host, stats.late_at)}
+
+
+def _by_stream(streams: list, times: list, latencies_s: dict[str, list[float]],
+               args: argparse.Namespace) -> list[dict]:
+    """Each stream's tail (`stats.stream_tails`) with its kind and, for fixed arrivals, its
+    phase in the period [ms] (where it sends, beside the others, every period)."""
+    from .stats import stream_tails
+
+    tails = stream_tails(latencies_s)
+    period_ms = 1e3 / args.hz
+    out = []
+    for stream, sends in zip(streams, times, strict=True):
+        phase = round(float(sends[0]) * 1e3 % period_ms, 3) \
+            if args.arrivals == "fixed" and len(sends) else None
+        out.append({"stream": stream.index, "kind": stream.kind, "phase_ms": phase,
+                    **tails.get(stream.id, {"answers": 0, "p50": None, "p99": None,
+                                            "max": None})})
+    return out
 
 
 def _event_loop(main):

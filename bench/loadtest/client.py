@@ -101,7 +101,8 @@ async def drive(url: str, load: Load, scenery: Scenery, stats: RunStats, *,
         verdict = answer.get("mllm")
         model = verdict.get("model") if isinstance(verdict, dict) else None
         record.answer(stream.kind, latency, lag, source,
-                      None if reason is None else str(reason), model, intended=intended)
+                      None if reason is None else str(reason), model, intended=intended,
+                      stream=stream.id)
 
     async def run_stream(stream: Stream, times: np.ndarray, pool: Http11Pool,
                          start: float) -> None:

@@ -285,6 +285,28 @@ def _host_table(report: dict) -> list[str]:
     return lines
 
 
+def _stream_lines(runs: list[dict], worst: int = 3) -> list[str]:
+    """Each count's spread of the streams' own p99, and its highest streams with their kind
+    and phase: with fixed arrivals the streams whose phases cluster set the tail."""
+    lines = []
+    for run in runs:
+        tails = [s for s in run.get("by_stream", []) if s["p99"] is not None]
+        if not tails:
+            continue
+        p99s = sorted(s["p99"] for s in tails)
+        top = sorted(tails, key=lambda s: -s["p99"])[:worst]
+        named = ", ".join(
+            f"stream {s['stream']} ({s['kind']}"
+            + ("" if s["phase_ms"] is None else f", phase {s['phase_ms']:.1f} ms")
+            + f") {_ms(s['p99'])}" for s in top)
+        lines.append(f"- {run['streams']} streams: p99 by stream {_ms(p99s[0])}-{_ms(p99s[-1])}"
+                     f" (median {_ms(p99s[len(p99s) // 2])}); the highest: {named}.")
+    if not lines:
+        return []
+    return ["", "Each stream's own p99 (ms; with fixed arrivals a stream sends at its phase in "
+            "the period, every period):", "", *lines]
+
+
 def render_markdown(report: dict) -> str:
     cfg, machine = report["config"], report["machine"]
     budget = cfg["budget_ms"]
@@ -318,6 +340,7 @@ def render_markdown(report: dict) -> str:
                 f"{_ms(lat['p50'])} | {_ms(lat['p90'])} | {_ms(lat['p99'])} | "
                 f"{_ms(lat['p99_9'])} | {_ms(lat['max'])} | {s['over_budget']} | {s['late']} | "
                 f"{_counts(s['errors']) if s['errors'] else 0} |")
+    lines += _stream_lines(report["runs"])
     lines += ["", "## Answers by source and fallback reason", "",
               "| streams | kind | source | fallback_reason | MLLM model |", "|---|---|---|---|---|"]
     for run in report["runs"]:

@@ -12,7 +12,10 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 
-__all__ = ["LATE_SLACK_MS", "PERCENTILES", "KindStats", "Latency", "RunStats"]
+import numpy as np
+
+__all__ = ["LATE_SLACK_MS", "PERCENTILES", "KindStats", "Latency", "RunStats",
+           "stream_tails"]
 
 LATE_SLACK_MS = 10.0  # [ms] an answer later than budget + this is "late": the goal is none
 PERCENTILES = (("p50", 50.0), ("p90", 90.0), ("p99", 99.0), ("p99_9", 99.9))
@@ -85,12 +88,16 @@ class RunStats:
         self.budget_ms = budget_ms
         self.kinds = {kind: KindStats() for kind in (*kinds, "all")}
         self.late_at: list[float] = []  # the late answers' intended send times, as given
+        self.by_stream: dict[str, list[float]] = {}  # stream id -> its answers' latencies [s]
 
     def answer(self, kind: str, latency_s: float, send_lag_s: float, source: str,
                fallback_reason: str | None, model: str | None, *,
-               intended: float | None = None) -> None:
+               intended: float | None = None, stream: str | None = None) -> None:
         """A decision that came back, `latency_s` after its intended send time (`intended`,
-        on the client's clock: kept for a late answer, to place it in time)."""
+        on the client's clock: kept for a late answer, to place it in time), for `stream`
+        (its id: each stream's own tail, `stream_tails`)."""
+        if stream is not None:
+            self.by_stream.setdefault(stream, []).append(latency_s)
         over = latency_s * 1e3 > self.budget_ms
         late = latency_s * 1e3 > self.budget_ms + LATE_SLACK_MS
         if late and intended is not None:
@@ -113,3 +120,17 @@ class RunStats:
 
     def summary(self) -> dict:
         return {kind: stats.summary() for kind, stats in self.kinds.items()}
+
+
+def stream_tails(latencies_s: dict[str, list[float]]) -> dict[str, dict]:
+    """Per stream id: answers, p50, p99 and max [ms] of its latencies, nearest-rank
+    percentiles (a stream has hundreds of answers, not a histogram's worth). A goal stated
+    "for every stream" is read here: with fixed arrivals each stream keeps its phase in the
+    period, and the streams whose phases cluster wait for each other every period."""
+    out = {}
+    for stream, values in latencies_s.items():
+        ms = np.asarray(values) * 1e3
+        p50, p99 = np.percentile(ms, (50.0, 99.0), method="inverted_cdf")
+        out[stream] = {"answers": len(ms), "p50": round(float(p50), 3),
+                       "p99": round(float(p99), 3), "max": round(float(ms.max()), 3)}
+    return out

@@ -13,6 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from bench.loadtest import cli as loadtest_cli
@@ -228,3 +229,21 @@ def test_two_mllm_replicas_are_each_scraped_and_reported(tmp_path: Path) -> None
     md = (out / "report.md").read_text()
     assert f"| 2 | mllm-0 ({stack.mllms[0]}) |" in md and f"| 2 | mllm-1 ({stack.mllms[1]}) |" \
         in md and "| 2 | all (2) |" in md and "| 2 | MLLM replicas together (2) |" in md
+
+
+def test_each_streams_tail_carries_its_kind_and_its_phase_in_the_period() -> None:
+    from bench.loadtest.schedule import Stream
+
+    streams = [Stream(index=k, id=f"lt-x-{k}", kind=kind, layout=0, phase_s=0.0)
+               for k, kind in enumerate(("hazard", "clear"))]
+    times = [np.array([0.012, 0.062, 0.112]), np.array([0.049, 0.099])]
+    latencies = {"lt-x-0": [0.004, 0.006, 0.010]}  # stream 1 got no answer
+    fixed = loadtest_cli._by_stream(streams, times, latencies,
+                                    argparse.Namespace(hz=20.0, arrivals="fixed"))
+    assert fixed[0] == {"stream": 0, "kind": "hazard", "phase_ms": 12.0, "answers": 3,
+                        "p50": 6.0, "p99": 10.0, "max": 10.0}
+    assert fixed[1] == {"stream": 1, "kind": "clear", "phase_ms": 49.0, "answers": 0,
+                        "p50": None, "p99": None, "max": None}
+    poisson = loadtest_cli._by_stream(streams, times, latencies,
+                                      argparse.Namespace(hz=20.0, arrivals="poisson"))
+    assert [s["phase_ms"] for s in poisson] == [None, None]  # no phase to keep

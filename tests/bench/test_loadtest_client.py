@@ -105,6 +105,8 @@ def test_the_stream_clock_and_id_go_into_every_request() -> None:
     assert sorted(b["timestamp"] for b in sent) == [round(0.02 * i, 6) for i in range(10)]
     assert {b["budget_ms"] for b in sent} == {50.0}
     assert stats.kinds["clear"].models == {"m": 10} and stats.kinds["hazard"].sources == {}
+    # each answer also counts in its own stream's tail
+    assert list(stats.by_stream) == ["lt-test-0"] and len(stats.by_stream["lt-test-0"]) == 10
 
 
 def test_a_dead_server_is_counted_as_failures_not_answers() -> None:

@@ -18,7 +18,7 @@ from bench.loadtest.knee import find_knee
 from bench.loadtest.procstat import listening_pid, sample
 from bench.loadtest.report import render_json, render_markdown
 from bench.loadtest.scrape import counter_deltas, gauge_stats, histogram_deltas, parse
-from bench.loadtest.stats import RunStats
+from bench.loadtest.stats import RunStats, stream_tails
 
 
 def _stats(latencies_ms: list[float], budget_ms: float = 50.0) -> RunStats:
@@ -40,6 +40,37 @@ def test_percentiles_per_kind_and_over_all() -> None:
         "count"] == 500
     assert summary["hazard"]["latency_ms"]["max"] == pytest.approx(1000, rel=2e-3)
     assert summary["clear"]["latency_ms"]["max"] == pytest.approx(999, rel=2e-3)
+
+
+def test_each_stream_has_its_own_tail_by_nearest_rank() -> None:
+    stats = RunStats(50.0, ("hazard", "clear"))
+    for i in range(1, 201):  # stream a: 1..200 ms; stream b: 5 ms 100 times
+        stats.answer("clear", i / 1e3, 0.0, "rule", None, None, stream="a")
+        if i <= 100:
+            stats.answer("hazard", 0.005, 0.0, "rule", None, None, stream="b")
+    stats.answer("clear", 0.5, 0.0, "rule", None, None)  # no stream named: in no tail
+    tails = stream_tails(stats.by_stream)
+    assert tails["a"] == {"answers": 200, "p50": 100.0, "p99": 198.0, "max": 200.0}
+    assert tails["b"] == {"answers": 100, "p50": 5.0, "p99": 5.0, "max": 5.0}
+    assert stats.kinds["all"].latency.count == 301
+
+
+def test_the_report_names_the_streams_with_the_highest_tails() -> None:
+    report = _report(None, [3])
+    report["runs"][0]["by_stream"] = [
+        {"stream": 0, "kind": "hazard", "phase_ms": 44.7, "answers": 10, "p50": 3.0,
+         "p99": 15.4, "max": 16.0},
+        {"stream": 1, "kind": "clear", "phase_ms": 1.9, "answers": 10, "p50": 2.0,
+         "p99": 8.1, "max": 9.0},
+        {"stream": 2, "kind": "clear", "phase_ms": None, "answers": 10, "p50": 2.5,
+         "p99": 11.2, "max": 12.0},
+        {"stream": 3, "kind": "clear", "phase_ms": None, "answers": 0, "p50": None,
+         "p99": None, "max": None}]
+    md = render_markdown(report)
+    assert ("- 3 streams: p99 by stream 8.10-15.40 (median 11.20); the highest: stream 0 "
+            "(hazard, phase 44.7 ms) 15.40, stream 2 (clear) 11.20, stream 1 (clear, phase "
+            "1.9 ms) 8.10.") in md
+    assert "Each stream's own p99" not in render_markdown(_report(None, [3]))
 
 
 def test_budget_and_late_thresholds() -> None:
