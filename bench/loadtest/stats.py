@@ -1,4 +1,4 @@
-"""Latency and answer counts of one load run, per stream kind: pure.
+"""Latency and answer counts of one load run, per stream kind (and latency per stream): pure.
 
 Latency is from each request's *intended* send time to its answer, recorded in an
 HdrHistogram (`Latency`), so a client that is late
