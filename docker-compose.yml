@@ -29,14 +29,14 @@
 # answers with the in-process rule and the rule decision meanwhile). Docker restarts on
 # exit, not on a failing healthcheck. Every image runs as uid 10001, not root.
 #
-# CPU priority, as `dual-aeb up` nices the MLLM: every MLLM container has a CPU weight of
-# 110 against the default 1024 of the rule service and the gateway (cgroup cpu.shares: the
-# weight of niceness 10), so that on a shared CPU its seconds of compute do not starve the
-# millisecond path, and its threads run at SCHED_IDLE (DUAL_AEB_MLLM_CPU_IDLE, as
-# `dual-aeb up --mllm-cpu-idle`). Each container is a cgroup, weighed before its threads:
-# a rule-path thread waking on a CPU the MLLM holds gets it at the scheduler's next tick,
-# not at once as inside one session under `dual-aeb up` (docs/gateway.md, "CPU priorities
-# hold within a session").
+# CPU priority, as `dual-aeb up` ranks the MLLM below the quick path: every MLLM container
+# has the least CPU weight, cpu_shares 2 (cgroup v2: cpu.weight 1), against the default 1024
+# of the rule service and the gateway, and its threads run at SCHED_IDLE
+# (DUAL_AEB_MLLM_CPU_IDLE, as `dual-aeb up --mllm-cpu-idle`). Each container is a cgroup, and
+# Linux weighs cgroups before their threads: a rule-path thread waking on a CPU an MLLM
+# thread holds preempts it at once only where the MLLM's cgroup weighs little enough; at
+# 110 (niceness 10's weight) 0.4 % of such wakes still waited for the scheduler's next tick,
+# at 2 none did (`python -m bench.idle_wakeup`, docs/gateway.md, "CPU priorities").
 
 x-healthcheck: &healthcheck
   interval: 10s
@@ -62,7 +62,7 @@ x-mllm: &mllm
     test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8102/readyz', timeout=2)"]
     start_period: 300s  # loading the model (where the package ships none, building one)
   restart: unless-stopped
-  cpu_shares: 110
+  cpu_shares: 2
 
 services:
   rule:
@@ -136,7 +136,7 @@ services:
       test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8102/readyz', timeout=2)"]
       start_period: 600s
     restart: unless-stopped
-    cpu_shares: 110
+    cpu_shares: 2
 
   gateway:
     build:

@@ -17,11 +17,18 @@ def spinners() -> list[str]:
 
 @pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="Linux's SCHED_IDLE")
 def test_each_arm_is_a_row_and_its_spinners_are_gone(capsys: pytest.CaptureFixture) -> None:
-    before = spinners()
+    before, group = spinners(), idle_wakeup._cpu_cgroup_of(os.getpid())
     assert idle_wakeup.main(["--wakes", "10", "--repeats", "1", "--period-ms", "2"]) == 0
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ")]
     assert [row.split(" | ")[0][2:] for row in rows[1:]] == list(idle_wakeup.ARMS)
     assert spinners() == before
+    # the cgroup arms run only where groups can be made, leave none behind and put this
+    # process back in its own
+    measured = {row.split(" | ")[0][2:]: "n/a" not in row for row in rows[1:]}
+    assert idle_wakeup.cgroups_usable() or not measured["spinners in a cgroup at cpu.shares 2"]
+    assert idle_wakeup._cpu_cgroup_of(os.getpid()) == group
+    if idle_wakeup.CPU_CGROUP.exists():
+        assert not list(idle_wakeup.CPU_CGROUP.glob("dual-aeb-idle-wakeup-*"))
 
 
 def test_lateness_is_measured_from_the_schedule() -> None:

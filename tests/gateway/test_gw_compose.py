@@ -23,6 +23,7 @@ REPLICAS = {"mllm-2": 8103, "mllm-3": 8104}  # the `replicas` profile, host port
 THREE = "http://mllm:8102,http://mllm-2:8102,http://mllm-3:8102"
 RESTARTS = {"unless-stopped", "on-failure", "always"}  # Docker restarts the exited container
 UID = "10001"
+MLLM_CPU_SHARES = 2  # the least weight Docker sets (cgroup v1 cpu.shares 2, v2 cpu.weight 1)
 
 
 def interpolated(value: object) -> str:
@@ -131,7 +132,7 @@ def test_docker_compose_config_validates() -> None:
         normalised = yaml.safe_load(done.stdout)["services"]
         assert {n for n, s in normalised.items() if "healthcheck" in s} >= set(PORTS)
         assert all(s["restart"] in RESTARTS for s in normalised.values())
-        assert {n for n, s in normalised.items() if s.get("cpu_shares") == 110} \
+        assert {n for n, s in normalised.items() if s.get("cpu_shares") == MLLM_CPU_SHARES} \
             == {n for n in normalised if n.startswith("mllm")}
         gateway_urls = normalised["gateway"]["environment"]["DUAL_AEB_GATEWAY_MLLM_URLS"]
         assert gateway_urls == (urls or "http://mllm:8102")
@@ -151,12 +152,13 @@ def instructions(text: str) -> list[tuple[str, str]]:
 
 
 def test_every_mllm_container_yields_the_cpu_to_the_quick_path(services: dict) -> None:
-    """As `dual-aeb up` nices the MLLM: a lower CPU weight for every MLLM container (the
-    weight of niceness 10) and its threads at SCHED_IDLE, the defaults for the rule service
-    and the gateway; and `docker-compose config` keeps it."""
+    """As `dual-aeb up` ranks the MLLM below the quick path: the least CPU weight for every
+    MLLM container (at which a waking rule-path thread preempts its threads at once, not at
+    the next tick) and its threads at SCHED_IDLE, the defaults for the rule service and the
+    gateway; and `docker-compose config` keeps it."""
     for name, service in services.items():
         if name.startswith("mllm"):
-            assert service.get("cpu_shares") == 110, name
+            assert service.get("cpu_shares") == MLLM_CPU_SHARES, name
             assert service["environment"]["DUAL_AEB_MLLM_CPU_IDLE"] == "true", name
         else:
             assert "cpu_shares" not in service, name
