@@ -39,9 +39,11 @@ from bench.rule_latency import machine
 __all__ = ["ARMS", "main"]
 
 CPU_CGROUP = Path("/sys/fs/cgroup/cpu")  # the cgroup v1 cpu controller, where mounted
+# arm -> the cpu.shares of the spinners' cgroup (this process's: 1024)
 _SHARES = {"spinners in a cgroup at cpu.shares 1024": 1024,
            "spinners in a cgroup at cpu.shares 110": 110,
            "spinners in a cgroup at cpu.shares 2": 2}
+# arm -> the autogroup niceness of the spinners' session (None: left as it is)
 _SESSIONS = {"no spinner": None, "spinners in this session": None,
              "spinners in a session of their own": None,
              "spinners in a session of their own at autogroup nice 19": 19}
