@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gateway.http11 import Http11Pool, HttpProtocolError
+
 from .scenes import Layout, Scenery
 from .schedule import Stream
 from .stats import RunStats
@@ -59,8 +61,6 @@ async def drive(url: str, load: Load, scenery: Scenery, stats: RunStats, *,
     the warm-up in `warmup`, else nowhere); returns the client's own account of how long
     the schedule and the drain took. `start`: the loop time of the schedule's zero (default
     50 ms from now); `on_done` is called after each request (a progress bar)."""
-    from gateway.http11 import Http11Pool, HttpProtocolError
-
     loop = asyncio.get_running_loop()
     pools = [Http11Pool(url, max_connections=CONNECTIONS_PER_STREAM) for _ in load.streams]
     pending: set[asyncio.Task] = set()

@@ -24,17 +24,30 @@ _LOWEST_US, _HIGHEST_US = 1, 3_600_000_000
 
 class Latency:
     """An HdrHistogram of latencies (us, 3 significant digits, 1 us to 1 h) and their sum
-    (hdrh's own mean walks every bucket in Python: 0.2 s a call)."""
+    (hdrh's own mean walks every bucket in Python: 0.2 s a call). Values are kept as they
+    come and go into the histogram when it is first read after them: hdrh records in Python,
+    about 12 us a value, which the client would otherwise spend between its sends."""
 
     def __init__(self) -> None:
         from hdrh.histogram import HdrHistogram
 
-        self.histogram = HdrHistogram(_LOWEST_US, _HIGHEST_US, 3)
+        self._histogram = HdrHistogram(_LOWEST_US, _HIGHEST_US, 3)
+        self._pending: list[int] = []  # [us] values not yet in the histogram
         self.total_s = 0.0
 
     def record(self, seconds: float) -> None:
-        self.histogram.record_value(min(_HIGHEST_US, max(_LOWEST_US, round(seconds * 1e6))))
+        self._pending.append(min(_HIGHEST_US, max(_LOWEST_US, round(seconds * 1e6))))
         self.total_s += seconds
+
+    @property
+    def histogram(self):
+        """The `hdrh.histogram.HdrHistogram` of every value recorded so far."""
+        if self._pending:
+            record = self._histogram.record_value
+            for value in self._pending:
+                record(value)
+            self._pending.clear()
+        return self._histogram
 
     @property
     def count(self) -> int:

@@ -18,7 +18,7 @@ from bench.loadtest.knee import find_knee
 from bench.loadtest.procstat import listening_pid, sample
 from bench.loadtest.report import render_json, render_markdown
 from bench.loadtest.scrape import counter_deltas, gauge_stats, histogram_deltas, parse
-from bench.loadtest.stats import RunStats, stream_tails
+from bench.loadtest.stats import Latency, RunStats, stream_tails
 
 
 def _stats(latencies_ms: list[float], budget_ms: float = 50.0) -> RunStats:
@@ -40,6 +40,16 @@ def test_percentiles_per_kind_and_over_all() -> None:
         "count"] == 500
     assert summary["hazard"]["latency_ms"]["max"] == pytest.approx(1000, rel=2e-3)
     assert summary["clear"]["latency_ms"]["max"] == pytest.approx(999, rel=2e-3)
+
+
+def test_values_recorded_after_a_read_are_in_the_next() -> None:
+    latency = Latency()
+    for ms in (1.0, 2.0, 3.0):
+        latency.record(ms / 1e3)
+    assert latency.count == 3 and latency.max_ms == pytest.approx(3.0, rel=2e-3)
+    latency.record(0.5)  # 500 ms, after the histogram was read
+    assert latency.count == 4 and latency.max_ms == pytest.approx(500.0, rel=2e-3)
+    assert latency.summary()["mean"] == pytest.approx((1 + 2 + 3 + 500) / 4)
 
 
 def test_each_stream_has_its_own_tail_by_nearest_rank() -> None:
