@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Sequence
 from typing import Annotated, Literal
 
 import shapely
@@ -25,6 +27,7 @@ __all__ = [
     "PredictedPose",
     "RuleParams",
     "Scene",
+    "ring_polygon",
 ]
 
 Heading = Annotated[float, finite(ge=-100.0, le=100.0,
@@ -39,6 +42,23 @@ Accel = Annotated[float, finite(ge=-50, le=50, description="[m/s^2]")]
 # TTC bounds and the emergency time: beyond 5 s no AEB rule applies (NCAP warns at 1.7 s), and
 # the projection offsets they imply (up to 5 s / dt) bound the work of one request
 TtcBound = Annotated[float, finite(gt=0, le=5.0)]
+
+
+@functools.lru_cache(maxsize=256)
+def _ring(ring: tuple[tuple[float, ...], ...]) -> tuple[shapely.Polygon, str | None]:
+    """A ring's polygon, and why it is not a simple ring with an area (None: it is). Cached
+    by its vertices: a map's drivable area recurs request after request, and building and
+    checking it costs more than the rest of the scene's validation. Shapely geometries are
+    immutable, so one polygon serves every request that names the same ring."""
+    polygon = shapely.polygons(ring)
+    if not shapely.is_valid(polygon) or shapely.area(polygon) <= 0.0:
+        return polygon, shapely.is_valid_reason(polygon)
+    return polygon, None
+
+
+def ring_polygon(ring: Sequence[Sequence[float]]) -> shapely.Polygon:
+    """The polygon of a drivable-area ring (x, y vertices), as validation built it."""
+    return _ring(tuple(map(tuple, ring)))[0]
 
 
 def _strictly_increasing(times: list[float], what: str) -> None:
@@ -163,8 +183,7 @@ class Scene(StrictModel):
         check_cap(value, info, "max_polygons")
         for i, ring in enumerate(value):
             check_cap(ring, info, "max_polygon_vertices")
-            polygon = shapely.polygons(ring)
-            if not shapely.is_valid(polygon) or shapely.area(polygon) <= 0.0:
-                raise ValueError(f"polygon {i} is not a simple ring with an area: "
-                                 f"{shapely.is_valid_reason(polygon)}")
+            _, invalid = _ring(tuple(map(tuple, ring)))
+            if invalid is not None:
+                raise ValueError(f"polygon {i} is not a simple ring with an area: {invalid}")
         return value

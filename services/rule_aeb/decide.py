@@ -28,6 +28,7 @@ import shapely
 
 from proto import Action, Scene
 from proto.rule import Reason, Rule, RuleDecision
+from proto.scene import ring_polygon
 
 from .agents import pack_agents, rollout_table
 from .config import RuleConfig
@@ -52,7 +53,8 @@ class _Candidate(NamedTuple):
 
 
 def drivable_area(scene: Scene) -> shapely.Geometry | None:
-    """The union of the scene's drivable-area polygons.
+    """The union of the scene's drivable-area polygons (each as the scene's validation built
+    it, `proto.scene.ring_polygon`).
 
     The contract admits simple rings with an area only (`proto.Scene`), so no repair is
     needed. Not prepared: it serves one or two predicates per assessment, too few to repay
@@ -62,8 +64,8 @@ def drivable_area(scene: Scene) -> shapely.Geometry | None:
     if not rings:
         return None
     if len(rings) == 1:
-        return shapely.polygons(rings[0])
-    return shapely.union_all(shapely.polygons([np.asarray(r, dtype=float) for r in rings]))
+        return ring_polygon(rings[0])
+    return shapely.union_all([ring_polygon(ring) for ring in rings])
 
 
 def _earliest(trig: Triggers, times: np.ndarray, bound: float, rule: Rule,

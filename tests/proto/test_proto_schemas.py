@@ -116,3 +116,18 @@ def test_a_validated_scene_is_plain_models() -> None:
     assert type(scene.agents) is list and isinstance(scene.agents[0], Agent)
     assert scene.__pydantic_private__ is None
     assert Scene.model_validate_json(scene.model_dump_json()) == scene
+
+
+def test_drivable_area_rings_are_simple_with_an_area_each_time_they_come() -> None:
+    bowtie = [[0, 0], [1, 1], [1, 0], [0, 1]]
+    flat = [[0, 0], [1, 0], [2, 0]]
+    square = [[0, 0], [1, 0], [1, 1], [0, 1]]
+    for _ in range(2):  # the second time from the ring cache: the same verdicts
+        for bad in (bowtie, flat):
+            with pytest.raises(ValidationError) as info:
+                Scene.model_validate_json(json.dumps(dict(BASE, drivable_area=[square, bad])))
+            (error,) = info.value.errors()
+            assert error["loc"] == ("drivable_area",)
+            assert "polygon 1 is not a simple ring with an area" in error["msg"]
+        Scene.model_validate_json(json.dumps(dict(BASE, drivable_area=[square])))
+

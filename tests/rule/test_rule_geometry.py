@@ -1,14 +1,20 @@
-"""The separating-axis box test against shapely, the reference for polygon overlap."""
+"""The separating-axis box test against shapely, the reference for polygon overlap; the
+drivable area as the scene's validation built it."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
+import pytest
 import shapely
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from proto import Scene
+from proto.scene import ring_polygon
+from services.rule_aeb.decide import drivable_area
 from services.rule_aeb.geometry import box_corners, boxes_overlap
 
 coord = st.floats(-6, 6, allow_nan=False)
@@ -60,3 +66,17 @@ def test_broadcasting_over_leading_axes() -> None:
     hit = boxes_overlap(ego, 4.0, 2.0, others, 1.0, 1.0)
     assert hit.shape == (2, 3)
     assert hit.tolist() == [[True, True, False]] * 2
+
+
+_BASE = {"ego": {"speed": 5.0}, "plan": [{"t": 0.5, "x": 2.5, "y": 0.0}]}
+
+
+def test_the_rule_core_uses_the_polygon_validation_built() -> None:
+    ring = [[-3.0, -2.0], [40.0, -2.0], [40.0, 6.5], [-3.0, 6.5]]
+    scene = Scene.model_validate_json(json.dumps(dict(_BASE, drivable_area=[ring])))
+    area = drivable_area(scene)
+    assert area is ring_polygon(ring)  # one polygon for both, not a second build
+    assert shapely.equals(area, shapely.polygons(ring))
+    two = Scene.model_validate_json(json.dumps(dict(_BASE, drivable_area=[
+        ring, [[40.0, -2.0], [60.0, -2.0], [60.0, 6.5], [40.0, 6.5]]])))
+    assert shapely.area(drivable_area(two)) == pytest.approx(43 * 8.5 + 20 * 8.5)
