@@ -44,13 +44,18 @@ Accel = Annotated[float, finite(ge=-50, le=50, description="[m/s^2]")]
 TtcBound = Annotated[float, finite(gt=0, le=5.0)]
 
 
-@functools.lru_cache(maxsize=256)
-def _ring(ring: tuple[tuple[float, ...], ...]) -> tuple[shapely.Polygon, str | None]:
+def _ring(ring: Sequence[Sequence[float]]) -> tuple[shapely.Polygon, str | None]:
     """A ring's polygon, and why it is not a simple ring with an area (None: it is). Cached
     by its vertices: a map's drivable area recurs request after request, and building and
     checking it costs more than the rest of the scene's validation. Shapely geometries are
     immutable, so one polygon serves every request that names the same ring."""
-    polygon = shapely.polygons(ring)
+    return _ring_of_vertices(tuple(map(tuple, ring)))
+
+
+@functools.lru_cache(maxsize=256)
+def _ring_of_vertices(vertices: tuple[tuple[float, ...], ...]
+                      ) -> tuple[shapely.Polygon, str | None]:
+    polygon = shapely.polygons(vertices)
     if not shapely.is_valid(polygon) or shapely.area(polygon) <= 0.0:
         return polygon, shapely.is_valid_reason(polygon)
     return polygon, None
@@ -58,7 +63,7 @@ def _ring(ring: tuple[tuple[float, ...], ...]) -> tuple[shapely.Polygon, str | N
 
 def ring_polygon(ring: Sequence[Sequence[float]]) -> shapely.Polygon:
     """The polygon of a drivable-area ring (x, y vertices), as validation built it."""
-    return _ring(tuple(map(tuple, ring)))[0]
+    return _ring(ring)[0]
 
 
 def _strictly_increasing(times: list[float], what: str) -> None:
@@ -183,7 +188,7 @@ class Scene(StrictModel):
         check_cap(value, info, "max_polygons")
         for i, ring in enumerate(value):
             check_cap(ring, info, "max_polygon_vertices")
-            _, invalid = _ring(tuple(map(tuple, ring)))
+            _, invalid = _ring(ring)
             if invalid is not None:
                 raise ValueError(f"polygon {i} is not a simple ring with an area: {invalid}")
         return value
