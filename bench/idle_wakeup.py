@@ -88,21 +88,15 @@ def _cgroups(shares: int) -> Iterator[Path]:
     own = CPU_CGROUP / f"dual-aeb-idle-wakeup-{os.getpid()}"
     other = CPU_CGROUP / f"dual-aeb-idle-wakeup-{os.getpid()}-spinners"
     back = CPU_CGROUP / _cpu_cgroup_of(os.getpid()).lstrip("/")
-    own.mkdir()
-    try:
-        other.mkdir()
-        try:
-            (own / "cpu.shares").write_text("1024")
-            (other / "cpu.shares").write_text(str(shares))
-            (own / "cgroup.procs").write_text(str(os.getpid()))
-            try:
-                yield other
-            finally:
-                (back / "cgroup.procs").write_text(str(os.getpid()))
-        finally:
-            other.rmdir()
-    finally:
-        own.rmdir()
+    with contextlib.ExitStack() as undo:  # (unwound in reverse: back first, then the groups)
+        for group in (own, other):
+            group.mkdir()
+            undo.callback(group.rmdir)
+        (own / "cpu.shares").write_text("1024")
+        (other / "cpu.shares").write_text(str(shares))
+        (own / "cgroup.procs").write_text(str(os.getpid()))
+        undo.callback((back / "cgroup.procs").write_text, str(os.getpid()))
+        yield other
 
 
 def _cpu_cgroup_of(pid: int) -> str:
