@@ -34,9 +34,10 @@
 # of the rule service and the gateway, and its threads run at SCHED_IDLE
 # (DUAL_AEB_MLLM_CPU_IDLE, as `dual-aeb up --mllm-cpu-idle`). Each container is a cgroup, and
 # Linux weighs cgroups before their threads: a rule-path thread waking on a CPU an MLLM
-# thread holds preempts it at once only where the MLLM's cgroup weighs little enough; at
-# 110 (niceness 10's weight) 0.4 % of such wakes still waited for the scheduler's next tick,
-# at 2 none did (`python -m bench.idle_wakeup`, docs/gateway.md, "CPU priorities").
+# thread holds preempts it at once only where the MLLM's cgroup weighs little enough: at
+# 110 (niceness 10's weight) 0.2-4.5 % of such wakes still waited for the scheduler's next
+# tick, run to run, at 2 at most 0.1 % over 2,000 wakes (`python -m bench.idle_wakeup`,
+# docs/gateway.md, "CPU priorities").
 
 x-healthcheck: &healthcheck
   interval: 10s
