@@ -275,7 +275,7 @@ def _run_count(n: int, args: argparse.Namespace, urls: dict, pids: dict, scenery
                run_id: str, replicas: list[dict]) -> dict:
     import asyncio
 
-    from .client import Load, drive
+    from .client import Load, clock, drive
     from .hoststat import host_summary
     from .report import mllm_replicas
     from .scenes import CYCLE_S
@@ -297,13 +297,12 @@ def _run_count(n: int, args: argparse.Namespace, urls: dict, pids: dict, scenery
     progress = _Progress(not args.no_progress, load.requests, f"{n} streams", "req")
 
     async def main() -> tuple[dict, dict, list]:
-        loop = asyncio.get_running_loop()
         watcher = Watcher(targets, args.scrape_s)
-        start = loop.time() + 0.05
+        start = clock() + 0.05
         sending = asyncio.create_task(drive(
             urls["gateway"], load, scenery, stats, warmup=warmup, start=start,
             timeout_s=args.timeout_s, on_done=progress.update))
-        await asyncio.sleep(max(0.0, start + args.warmup_s - loop.time()))
+        await asyncio.sleep(max(0.0, start + args.warmup_s - clock()))
         await watcher.start()  # the services' counters and CPU from the end of the warm-up
         try:
             client = await sending

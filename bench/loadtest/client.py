@@ -7,12 +7,18 @@ machine would load the very CPU being measured). A stream whose previous request
 out opens another connection instead of waiting, as an AD stack on its own clock would
 send. If the client itself is late (the event loop busy, the pool's limit reached), the
 lateness is part of the latency, and is reported on its own as the send lag.
+
+Times are on `clock` (`time.perf_counter`), not the event loop's: uvloop's `loop.time()`
+counts whole milliseconds, and its timers fire up to half a millisecond early. A request
+sent before its intended time counts from when it left, so an early timer never shortens a
+latency.
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -24,9 +30,10 @@ from .scenes import Layout, Scenery
 from .schedule import Stream
 from .stats import RunStats
 
-__all__ = ["Load", "drive", "request_head"]
+__all__ = ["Load", "clock", "drive", "request_head"]
 
 CONNECTIONS_PER_STREAM = 16
+clock = time.perf_counter  # [s] the load test's clock: intended and actual send, answer
 
 
 @dataclass(frozen=True)
@@ -59,8 +66,8 @@ async def drive(url: str, load: Load, scenery: Scenery, stats: RunStats, *,
                 on_done: Callable[[], object] | None = None) -> dict:
     """Send `load` to the gateway at `url` and record every answer in `stats` (those of
     the warm-up in `warmup`, else nowhere); returns the client's own account of how long
-    the schedule and the drain took. `start`: the loop time of the schedule's zero (default
-    50 ms from now); `on_done` is called after each request (a progress bar)."""
+    the schedule and the drain took. `start`: the schedule's zero on `clock` (default 50 ms
+    from now); `on_done` is called after each request (a progress bar)."""
     loop = asyncio.get_running_loop()
     pools = [Http11Pool(url, max_connections=CONNECTIONS_PER_STREAM) for _ in load.streams]
     pending: set[asyncio.Task] = set()
@@ -70,11 +77,12 @@ async def drive(url: str, load: Load, scenery: Scenery, stats: RunStats, *,
         record = stats if t >= load.warmup_s else warmup
         layout = load.layouts[stream.kind][stream.layout]
         body = request_head(stream.id, t, budget) + scenery.tail(layout, stream.phase_s + t)
-        lag = loop.time() - intended
+        sent = clock()
+        lag = sent - intended
         try:
-            async with asyncio.timeout_at(intended + timeout_s):
+            async with asyncio.timeout(intended + timeout_s - sent):
                 status, payload = await pool.post("/v1/decide", body)
-            latency = loop.time() - intended
+            latency = clock() - min(intended, sent)
         except TimeoutError:
             if record is not None:
                 record.failure(stream.kind, "no_answer")
@@ -108,7 +116,7 @@ async def drive(url: str, load: Load, scenery: Scenery, stats: RunStats, *,
                          start: float) -> None:
         for t in times.tolist():
             intended = start + t
-            delay = intended - loop.time()
+            delay = intended - clock()
             if delay > 0:
                 await asyncio.sleep(delay)
             task = loop.create_task(one(stream, pool, t, intended))
@@ -116,12 +124,12 @@ async def drive(url: str, load: Load, scenery: Scenery, stats: RunStats, *,
             task.add_done_callback(pending.discard)
 
     if start is None:
-        start = loop.time() + 0.05  # every stream's schedule laid out before the first send
+        start = clock() + 0.05  # every stream's schedule laid out before the first send
     try:
         await asyncio.gather(*(run_stream(s, t, p, start)
                                for s, t, p in zip(load.streams, load.times, pools,
                                                   strict=True)))
-        scheduled = loop.time() - start
+        scheduled = clock() - start
         while pending:
             await asyncio.gather(*list(pending), return_exceptions=True)
     finally:
@@ -129,4 +137,4 @@ async def drive(url: str, load: Load, scenery: Scenery, stats: RunStats, *,
             task.cancel()
         for pool in pools:
             await pool.aclose()
-    return {"schedule_s": round(scheduled, 3), "drained_s": round(loop.time() - start, 3)}
+    return {"schedule_s": round(scheduled, 3), "drained_s": round(clock() - start, 3)}

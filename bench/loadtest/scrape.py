@@ -18,6 +18,7 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 
 from . import hoststat, procstat
+from .client import clock
 
 __all__ = ["Samples", "Target", "Watcher", "counter_deltas", "gauge_stats",
            "histogram_deltas", "parse", "process_summary"]
@@ -151,7 +152,7 @@ class Watcher:
         self._proc: dict[str, list[tuple[float, float, int]]] = defaultdict(list)
         self._task: asyncio.Task | None = None
         self._client = httpx.AsyncClient()
-        self.host: list[hoststat.HostSample] = []  # the machine's CPU, on the loop's clock
+        self.host: list[hoststat.HostSample] = []  # the machine's CPU, on the client's clock
 
     async def _scrape(self, target: Target) -> str | None:
         if target.url is None:
@@ -163,7 +164,7 @@ class Watcher:
         return response.text if response.status_code == 200 else None
 
     async def _round(self) -> None:
-        host = hoststat.read(asyncio.get_running_loop().time())  # before the scrapes' waits
+        host = hoststat.read(clock())  # before the scrapes' waits
         if host is not None:
             self.host.append(host)
         texts = await asyncio.gather(*(self._scrape(t) for t in self.targets))

@@ -8,8 +8,9 @@ import json
 import time
 
 import numpy as np
+import pytest
 
-from bench.loadtest.client import Load, drive
+from bench.loadtest.client import Load, clock, drive
 from bench.loadtest.scenes import Layout, Scenery
 from bench.loadtest.schedule import Stream
 from bench.loadtest.stats import RunStats
@@ -20,8 +21,11 @@ LAYOUT = Layout("clear", 0)
 SCENERY = Scenery({LAYOUT: [b',"scene":{},"frame":"x"}']}, {LAYOUT: [1]})
 
 
-async def _server(service_s: float, serial: bool) -> tuple[asyncio.Server, list[bytes]]:
-    """Answers every POST after `service_s`; `serial`: one request at a time in all."""
+async def _server(service_s: float, serial: bool, exact: bool = False
+                  ) -> tuple[asyncio.Server, list[bytes]]:
+    """Answers every POST after `service_s`; `serial`: one request at a time in all;
+    `exact`: waits by `time.sleep` (an event loop's timer may fire early), blocking the
+    loop."""
     lock = asyncio.Lock()
     bodies: list[bytes] = []
 
@@ -31,7 +35,9 @@ async def _server(service_s: float, serial: bool) -> tuple[asyncio.Server, list[
                 head = await reader.readuntil(b"\r\n\r\n")
                 length = int(head.lower().split(b"content-length: ")[1].split(b"\r\n")[0])
                 bodies.append(await reader.readexactly(length))
-                if serial:
+                if exact:
+                    time.sleep(service_s)
+                elif serial:
                     async with lock:
                         await asyncio.sleep(service_s)
                 else:
@@ -55,14 +61,14 @@ def _load(hz: float, duration_s: float) -> Load:
 
 
 async def _drive(load: Load, service_s: float, serial: bool, block: tuple[float, float] | None
-                 = None) -> tuple[RunStats, list[bytes]]:
-    server, bodies = await _server(service_s, serial)
+                 = None, exact: bool = False) -> tuple[RunStats, list[bytes]]:
+    server, bodies = await _server(service_s, serial, exact)
     port = server.sockets[0].getsockname()[1]
     stats = RunStats(load.budget_ms, ("hazard", "clear"))
     loop = asyncio.get_running_loop()
-    start = loop.time() + 0.05
+    start = clock() + 0.05
     if block is not None:  # the client's own loop stalls, as a GC pause or a busy CPU would
-        loop.call_at(start + block[0], time.sleep, block[1] - block[0])
+        loop.call_later(start + block[0] - clock(), time.sleep, block[1] - block[0])
     try:
         await drive(f"http://127.0.0.1:{port}", load, SCENERY, stats, start=start, timeout_s=5)
     finally:
@@ -84,6 +90,19 @@ def test_a_server_that_falls_behind_shows_its_backlog_in_full() -> None:
     assert all_.late >= 31 and all_.over_budget >= all_.late
     assert all_.send_lag.percentile_ms(90) < 200  # it was the server, not the client
     assert all_.sources == {"rule": 50} and all_.fallback_reasons == {"mllm_saturated": 50}
+
+
+def test_on_uvloop_latency_counts_in_microseconds_and_never_before_the_send() -> None:
+    # uvloop's own clock counts whole milliseconds and its timers fire up to 0.5 ms early:
+    # read on it, every latency would be a whole number of milliseconds, and some answers
+    # from a server that takes 5 ms would read 4 ms
+    uvloop = pytest.importorskip("uvloop")
+    with asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:
+        stats, _ = runner.run(_drive(_load(100.0, 1.0), 0.005, serial=False, exact=True))
+    latencies = stats.by_stream["lt-test-0"]
+    assert len(latencies) == 100
+    assert min(latencies) >= 0.005  # from the actual send when a timer fired early
+    assert sum(abs(x * 1e3 - round(x * 1e3)) > 0.01 for x in latencies) > 50
 
 
 def test_a_client_late_sending_counts_its_lateness() -> None:
