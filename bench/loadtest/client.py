@@ -108,9 +108,12 @@ async def drive(url: str, load: Load, scenery: Scenery, stats: RunStats, *,
         reason = answer.get("fallback_reason")
         verdict = answer.get("mllm")
         model = verdict.get("model") if isinstance(verdict, dict) else None
+        timings = answer.get("timings_ms")
+        total_ms = timings.get("total") if isinstance(timings, dict) else None
         record.answer(stream.kind, latency, lag, source,
                       None if reason is None else str(reason), model, intended=intended,
-                      stream=stream.id)
+                      stream=stream.id, gateway_s=total_ms / 1e3
+                      if isinstance(total_ms, int | float) and total_ms >= 0 else None)
 
     async def run_stream(stream: Stream, times: np.ndarray, pool: Http11Pool,
                          start: float) -> None:

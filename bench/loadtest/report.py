@@ -285,6 +285,26 @@ def _host_table(report: dict) -> list[str]:
     return lines
 
 
+def _gateway_time_lines(runs: list[dict]) -> list[str]:
+    """The gateway's own time per kind (its `timings_ms.total`, receipt to answer) beside
+    the latency: the difference is outside its clock (the client's send lag, the way there
+    and back, the gateway's event loop taking the request up and writing the answer)."""
+    parts = []
+    for run in runs:
+        kinds = [(kind, s["gateway_ms"], s["latency_ms"]) for kind, s in run["kinds"].items()
+                 if s.get("gateway_ms", {}).get("count")]
+        if kinds:
+            parts.append(f"{run['streams']} streams " + ", ".join(
+                f"{kind} p50 {_ms(own['p50'])} p99 {_ms(own['p99'])} (latency p99 "
+                f"{_ms(lat['p99'])})" for kind, own, lat in kinds))
+    if not parts:
+        return []
+    return ["", "The gateway's own time (its `timings_ms.total`, from its receipt to its "
+            "answer, ms): " + "; ".join(parts) + ". The rest of a latency is outside the "
+            "gateway's clock: the client's send lag, the way there and back, and the "
+            "gateway's event loop taking the request up and writing the answer."]
+
+
 def _stream_lines(runs: list[dict], worst: int = 3) -> list[str]:
     """Each count's spread of the streams' own p99, and its highest streams with their kind
     and phase: with fixed arrivals the streams whose phases cluster set the tail."""
@@ -399,6 +419,7 @@ def render_markdown(report: dict) -> str:
     lags = [(run["streams"], run["kinds"]["all"]["send_lag_ms"]) for run in report["runs"]]
     lines += ["", "Client send lag (intended to actual send, ms): " + "; ".join(
         f"{n} streams p99 {_ms(lag['p99'])}, max {_ms(lag['max'])}" for n, lag in lags) + "."]
+    lines += _gateway_time_lines(report["runs"])
     if cfg.get("warmup_s"):
         lines += ["", f"Warm-up ({cfg['warmup_s']:g} s before each count, not in the tables): "
                   + "; ".join(_warmup(run) for run in report["runs"]) + "."]

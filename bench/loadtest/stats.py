@@ -77,6 +77,7 @@ class KindStats:
 
     latency: Latency = field(default_factory=Latency)
     send_lag: Latency = field(default_factory=Latency)
+    gateway: Latency = field(default_factory=Latency)  # its own time: `timings_ms.total`
     over_budget: int = 0
     late: int = 0
     sources: Counter = field(default_factory=Counter)
@@ -87,6 +88,7 @@ class KindStats:
     def summary(self) -> dict:
         return {"latency_ms": self.latency.summary(),
                 "send_lag_ms": self.send_lag.summary(),
+                "gateway_ms": self.gateway.summary(),
                 "over_budget": self.over_budget, "late": self.late,
                 "sources": dict(self.sources.most_common()),
                 "fallback_reasons": dict(self.fallback_reasons.most_common()),
@@ -105,10 +107,12 @@ class RunStats:
 
     def answer(self, kind: str, latency_s: float, send_lag_s: float, source: str,
                fallback_reason: str | None, model: str | None, *,
-               intended: float | None = None, stream: str | None = None) -> None:
+               intended: float | None = None, stream: str | None = None,
+               gateway_s: float | None = None) -> None:
         """A decision that came back, `latency_s` after its intended send time (`intended`,
         on the client's clock: kept for a late answer, to place it in time), for `stream`
-        (its id: each stream's own tail, `stream_tails`)."""
+        (its id: each stream's own tail, `stream_tails`); `gateway_s`: the part the gateway
+        timed itself, from its receipt to its answer (`timings_ms.total`), when it said."""
         if stream is not None:
             self.by_stream.setdefault(stream, []).append(latency_s)
         over = latency_s * 1e3 > self.budget_ms
@@ -118,6 +122,8 @@ class RunStats:
         for stats in (self.kinds[kind], self.kinds["all"]):
             stats.latency.record(latency_s)
             stats.send_lag.record(send_lag_s)
+            if gateway_s is not None:
+                stats.gateway.record(gateway_s)
             stats.over_budget += over
             stats.late += late
             stats.sources[source] += 1

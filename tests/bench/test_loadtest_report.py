@@ -188,6 +188,25 @@ def test_a_process_sample_counts_its_live_children() -> None:
         child.communicate("")
 
 
+def test_the_gateways_own_time_is_kept_beside_the_latency() -> None:
+    stats = RunStats(50.0, ("hazard", "clear"))
+    for i in range(1, 101):  # latency i + 2 ms, of which the gateway timed i ms
+        stats.answer("clear", (i + 2) / 1e3, 0.0, "rule", None, None, gateway_s=i / 1e3)
+    stats.answer("hazard", 0.004, 0.0, "rule", None, None)  # an answer without timings
+    summary = stats.summary()
+    assert summary["clear"]["gateway_ms"]["count"] == 100
+    assert summary["clear"]["gateway_ms"]["p99"] == pytest.approx(99.0, rel=2e-3)
+    assert summary["clear"]["latency_ms"]["p99"] == pytest.approx(101.0, rel=2e-3)
+    assert summary["hazard"]["gateway_ms"]["count"] == 0
+    report = _report(None, [3])
+    report["runs"][0]["kinds"] = summary
+    md = render_markdown(report)
+    assert ("The gateway's own time (its `timings_ms.total`, from its receipt to its answer, "
+            "ms): 3 streams clear p50 50.02 p99 99.01 (latency p99 101.06), all p50 50.02 "
+            "p99 99.01 (latency p99 101.06).") in md  # (HdrHistogram's bucket values)
+    assert "gateway's own time" not in render_markdown(_report(None, [3]))
+
+
 def _report(profile: dict | None, counts: list[int]) -> dict:
     runs = []
     for n in counts:
