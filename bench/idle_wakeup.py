@@ -1,5 +1,6 @@
 """How late a quick thread wakes where a SCHED_IDLE process holds every CPU, by the spinners'
-session or cgroup and its weight.
+session or cgroup and its weight; and where normal threads of its own priority do, by the
+quick thread's CPU slice.
 
     python -m bench.idle_wakeup [--period-ms 5] [--work-ms 1] [--wakes 1500] [--repeats 2]
 
@@ -15,9 +16,12 @@ preempted at once for a woken normal thread of its own group, and across groups 
 its group's weight is low enough for the woken group to be due first; at an equal weight the
 woken thread waits for the next scheduler tick. That is why `dual-aeb up`, the load test's
 stack and the gateway's prepare workers keep one session (`services/common/cpu.py`), and why
-the compose file gives every MLLM container the least CPU weight. Arms alternate within each
-repeat, so a drift of the machine's speed reaches every row alike; an arm this machine
-cannot set up prints n/a.
+the compose file gives every MLLM container the least CPU weight. Against normal spinners
+of its own priority in its session, the waking thread waits out the running one's slice
+(the kernel's, 1.4 ms on 2 CPUs) unless it asked for a short one itself (Linux 6.12+,
+`services.common.cpu.set_slice`), as the gateway's event loop does (`loop_slice_ms`).
+Arms alternate within each repeat, so a drift of the machine's speed reaches every row
+alike; an arm this machine cannot set up prints n/a.
 """
 
 from __future__ import annotations
@@ -35,10 +39,12 @@ import numpy as np
 
 from bench.prepare_gaps import spin
 from bench.rule_latency import machine
+from services.common.cpu import custom_slices, set_slice
 
 __all__ = ["ARMS", "main"]
 
 CPU_CGROUP = Path("/sys/fs/cgroup/cpu")  # the cgroup v1 cpu controller, where mounted
+SHORT_SLICE_MS = 0.1  # the gateway's default loop_slice_ms
 # arm -> the cpu.shares of the spinners' cgroup (this process's: 1024)
 _SHARES = {"spinners in a cgroup at cpu.shares 1024": 1024,
            "spinners in a cgroup at cpu.shares 110": 110,
@@ -47,9 +53,14 @@ _SHARES = {"spinners in a cgroup at cpu.shares 1024": 1024,
 _SESSIONS = {"no spinner": None, "spinners in this session": None,
              "spinners in a session of their own": None,
              "spinners in a session of their own at autogroup nice 19": 19}
-ARMS = (*_SESSIONS, *_SHARES)
+# arm -> the slice [ms] this thread asks for against normal spinners (0: the kernel's)
+_SLICES = {"normal spinners in this session": 0.0,
+           f"normal spinners in this session, this thread at a {SHORT_SLICE_MS} ms slice":
+           SHORT_SLICE_MS}
+ARMS = (*_SESSIONS, *_SHARES, *_SLICES)
 
-_SPIN = ("import os, sys\n"
+_MARK = "# bench.idle_wakeup spinner\n"  # in each spinner's command line
+_SPIN = (_MARK + "import os, sys\n"
          "if len(sys.argv) > 1:  # this session's autogroup niceness\n"
          "    with open('/proc/self/autogroup', 'w') as f:\n"
          "        f.write(sys.argv[1])\n"
@@ -73,10 +84,12 @@ def _lateness_ms(period_s: float, work_s: float, wakes: int) -> np.ndarray:
     return late
 
 
-def _spinners(*, new_session: bool, nice: int | None = None) -> list[subprocess.Popen]:
-    """One SCHED_IDLE spinner per CPU."""
+def _spinners(*, new_session: bool, nice: int | None = None, idle: bool = True
+              ) -> list[subprocess.Popen]:
+    """One spinner per CPU: SCHED_IDLE, or (`idle` false) at this process's priority."""
+    code = _SPIN if idle else _MARK + "while True:\n    pass\n"
     extra = [] if nice is None else [str(nice)]
-    return [subprocess.Popen([sys.executable, "-c", _SPIN, *extra],
+    return [subprocess.Popen([sys.executable, "-c", code, *extra],
                              start_new_session=new_session)
             for _ in range(os.cpu_count() or 1)]
 
@@ -136,6 +149,12 @@ def _arm(name: str, period_s: float, work_s: float, wakes: int) -> np.ndarray | 
             stack.callback(_stop, spinners)
             for spinner in spinners:
                 (group / "cgroup.procs").write_text(str(spinner.pid))
+        elif name in _SLICES:
+            if not custom_slices() or not set_slice(_SLICES[name]):
+                return None
+            stack.callback(set_slice, 0.0)
+            spinners = _spinners(new_session=False, idle=False)
+            stack.callback(_stop, spinners)
         elif name != ARMS[0]:
             own = name != "spinners in this session"
             spinners = _spinners(new_session=own, nice=_SESSIONS[name])

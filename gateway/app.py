@@ -23,6 +23,7 @@ from starlette.types import Receive, Scope, Send
 
 from proto import DecideRequest, DecideResponse, Scene
 from services.common import ServiceError, install_common, parse_body
+from services.common.cpu import set_slice
 from services.common.docs import install_docs
 from services.common.fastpath import FastPathApp
 from services.common.guard import HostOriginGuard
@@ -104,6 +105,8 @@ def create_app(settings: GatewaySettings | None = None, *, rule: RuleClient | No
         service = build_service(settings, rule=rule, local_rule=local_rule, mllm=mllm,
                                 metrics=metrics, clock=clock)
         await service.warm_up(WARM_UP_SCENE)
+        if settings.loop_slice_ms:  # this loop's thread (the workers started keep their own)
+            set_slice(settings.loop_slice_ms)
         gc.freeze()  # start-up objects live as long as the process: keep them out of collections
         holder["service"] = service
         try:

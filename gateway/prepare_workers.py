@@ -22,7 +22,8 @@ deployment by niceness and policy, `services/common/cpu.py`) and a process group
 (a terminal's Ctrl-C reaches the gateway, which closes the workers' sockets). Workers run
 `nice` steps below the gateway: under overload the loop, which answers every request and
 sheds what cannot be prepared in time, must not wait for the CPU behind the work it hands
-out.
+out. They run in the kernel's own slice, not the short one the loop may ask for (they
+would inherit it).
 
 The loop sends each body with its length and the time (`time.monotonic`, the same clock in
 every process) after which the worker could no longer answer it in time (the end of the
@@ -63,6 +64,7 @@ from pathlib import Path
 from typing import Any
 
 from proto import Limits
+from services.common.cpu import set_slice
 
 from .prepare import Prepared, prepare
 
@@ -424,6 +426,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C stops the gateway; we follow it
     signal.signal(signal.SIGTTOU, signal.SIG_IGN)  # a background group may write the terminal
     os.nice(args.nice)
+    set_slice(0)  # the kernel's slice: the short one the gateway's loop asks for is its own
     sock = socket.socket(fileno=args.fd)
     with contextlib.suppress(BrokenPipeError, ConnectionResetError), sock:
         _serve(sock, Limits.model_validate_json(args.limits), args.digest)

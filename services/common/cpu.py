@@ -2,6 +2,7 @@
 
     run_when_idle()    # every thread of this process (and each it starts later) at SCHED_IDLE
     os.nice(5)         # what else runs below the quick path: niceness
+    set_slice(0.1)     # the quick thread itself: short slices, so it is due first on waking
 
 Niceness alone leaves a low-priority process's thread running when a quick one wakes: the
 kernel lets the running thread finish its slice first, and a CPU where it runs counts as
@@ -17,15 +18,28 @@ waking in another session, preempted only at the next scheduler tick (4 ms at 25
 of its own session. So the processes of one deployment share one session: `dual-aeb up`
 and the load test's stack keep their children in their own (each child in a process group
 of its own, for signals), and the gateway keeps its prepare workers in its.
+
+Against a thread of its own priority that computes (an AD stack's on the same box), a quick
+thread that wakes waits out the rest of the other's slice (the kernel's default: 1.4 ms on a
+2-CPU machine, more on bigger ones) unless it asked for a shorter slice itself (`set_slice`,
+Linux 6.12+): its next deadline then comes first, and it runs at once.
 """
 
 from __future__ import annotations
 
+import ctypes
 import os
+import platform
+import struct
 import sys
 from pathlib import Path
 
-__all__ = ["run_when_idle"]
+__all__ = ["custom_slices", "run_when_idle", "set_slice", "slice_ms"]
+
+# sched_setattr(2), sched_getattr(2): x86_64's numbers, and the generic table's (arm64: Jetson)
+_SCHED_CALLS = {"x86_64": (314, 315), "aarch64": (274, 275)}
+_SCHED_ATTR = struct.Struct("IIQiIQQQ")  # struct sched_attr as first published (48 bytes)
+_RUNTIME = 5  # its sched_runtime: a SCHED_OTHER thread's slice [ns] (0: the kernel's)
 
 
 def run_when_idle() -> bool:
@@ -43,3 +57,66 @@ def run_when_idle() -> bool:
         except ProcessLookupError:  # the thread ended meanwhile
             pass
     return True
+
+
+def set_slice(slice_ms: float, tid: int = 0) -> bool:
+    """Ask the kernel to run thread `tid` (0: the calling one) in slices of `slice_ms`
+    (Linux 6.12+ takes a fair thread's `sched_runtime` as its slice, clamped to 0.1-100 ms;
+    0: the kernel's default again), keeping its policy and niceness (a SCHED_IDLE thread
+    keeps the kernel's slice). Threads and processes it starts later inherit the slice.
+    False, with a line on stderr, where the call is missing or refused; kernels before 6.12
+    (`custom_slices`) accept it and keep their own slice. Needs no privilege."""
+    call = _sched_calls()
+    if call is None:
+        return False
+    attr = _get_attr(call[1], tid)
+    if attr is None:
+        return False
+    attr[0], attr[_RUNTIME] = _SCHED_ATTR.size, round(slice_ms * 1e6)
+    buf = ctypes.create_string_buffer(_SCHED_ATTR.pack(*attr), _SCHED_ATTR.size)
+    if _libc().syscall(call[0], tid, buf, 0) != 0:
+        return _refused("sched_setattr")
+    return True
+
+
+def slice_ms(tid: int = 0) -> float | None:
+    """[ms] the slice thread `tid` (0: the calling one) runs in, or None where it cannot be
+    read."""
+    call = _sched_calls()
+    attr = None if call is None else _get_attr(call[1], tid)
+    return None if attr is None else attr[_RUNTIME] / 1e6
+
+
+def custom_slices() -> bool:
+    """Whether this kernel runs a thread in the slice it asks for (Linux 6.12+, on a machine
+    whose system call numbers `set_slice` knows)."""
+    if not sys.platform.startswith("linux") or platform.machine() not in _SCHED_CALLS:
+        return False
+    major, minor = (int(part) for part in platform.release().split("-")[0].split(".")[:2])
+    return (major, minor) >= (6, 12)
+
+
+def _sched_calls() -> tuple[int, int] | None:
+    call = _SCHED_CALLS.get(platform.machine()) if sys.platform.startswith("linux") else None
+    if call is None:
+        print(f"cpu slice: no sched_setattr known on {sys.platform} {platform.machine()}; "
+              "the thread keeps the kernel's slice", file=sys.stderr)
+    return call
+
+
+def _get_attr(number: int, tid: int) -> list | None:
+    buf = ctypes.create_string_buffer(_SCHED_ATTR.size)
+    if _libc().syscall(number, tid, buf, _SCHED_ATTR.size, 0) != 0:
+        _refused("sched_getattr")
+        return None
+    return list(_SCHED_ATTR.unpack(buf.raw))
+
+
+def _libc() -> ctypes.CDLL:
+    return ctypes.CDLL(None, use_errno=True)
+
+
+def _refused(call: str) -> bool:
+    print(f"cpu slice: {call} failed ({os.strerror(ctypes.get_errno())}); the thread keeps "
+          "its slice", file=sys.stderr)
+    return False

@@ -8,20 +8,31 @@ import subprocess
 import pytest
 
 from bench import idle_wakeup
+from services.common.cpu import custom_slices, slice_ms
+
+
+def measured_row(rows: list[str], arm: str) -> bool:
+    return next("n/a" not in row for row in rows if row.startswith(f"| {arm} |"))
 
 
 def spinners() -> list[str]:
-    done = subprocess.run(["pgrep", "-f", "os.SCHED_IDLE"], capture_output=True, text=True)
+    done = subprocess.run(["pgrep", "-f", "bench.idle_wakeup spinner"], capture_output=True,
+                          text=True)
     return [pid for pid in done.stdout.split() if int(pid) != os.getpid()]
 
 
 @pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="Linux's SCHED_IDLE")
 def test_each_arm_is_a_row_and_its_spinners_are_gone(capsys: pytest.CaptureFixture) -> None:
     before, group = spinners(), idle_wakeup._cpu_cgroup_of(os.getpid())
+    own_slice = slice_ms()
     assert idle_wakeup.main(["--wakes", "10", "--repeats", "1", "--period-ms", "2"]) == 0
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ")]
     assert [row.split(" | ")[0][2:] for row in rows[1:]] == list(idle_wakeup.ARMS)
     assert spinners() == before
+    # the short-slice arm runs where the kernel takes one, and gives this thread its own back
+    short = next(arm for arm in idle_wakeup.ARMS if arm.endswith("ms slice"))
+    assert measured_row(rows, short) == custom_slices()
+    assert slice_ms() == own_slice
     # the cgroup arms run only where groups can be made, leave none behind and put this
     # process back in its own
     measured = {row.split(" | ")[0][2:]: "n/a" not in row for row in rows[1:]}

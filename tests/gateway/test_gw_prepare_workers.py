@@ -27,6 +27,7 @@ from gateway.prepare import Prepared, budget_hint, input_digest, prepare
 from gateway.prepare_workers import MAX_HELD, PrepareWorkers, WorkerGone, WorkersBusy
 from gateway.service import Decided, DecideService
 from proto import Action, DecideRequest, DecideResponse, FallbackReason, Limits
+from services.common.cpu import custom_slices, slice_ms
 from services.common.http import Overloaded, ServiceError
 from services.rule_aeb import assess
 
@@ -553,6 +554,9 @@ def test_a_live_gateway_with_prepare_workers_needs_no_rule_service(tmp_path: Pat
         children = [int(p) for p in Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
                     .read_text().split()]
         assert len(children) == 2
+        if custom_slices():  # the event loop's thread asked for a short slice, not its workers
+            assert slice_ms(proc.pid) == GatewaySettings().loop_slice_ms
+            assert [slice_ms(pid) for pid in children] == [slice_ms()] * 2
     end = time.monotonic() + 10.0  # they leave with the gateway
     while any(alive(pid) for pid in children):
         assert time.monotonic() < end, "prepare workers outlived the gateway"
