@@ -19,7 +19,7 @@ stack and the gateway's prepare workers keep one session (`services/common/cpu.p
 the compose file gives every MLLM container the least CPU weight. Against normal spinners
 of its own priority in its session, the waking thread waits out the running one's slice
 (the kernel's, 1.4 ms on 2 CPUs) unless it asked for a short one itself (Linux 6.12+,
-`services.common.cpu.set_slice`), as the gateway's event loop does (`loop_slice_ms`).
+`services.common.cpu.set_slice`), as the gateway's event loop can (`loop_slice_ms`).
 Arms alternate within each repeat, so a drift of the machine's speed reaches every row
 alike; an arm this machine cannot set up prints n/a.
 """
@@ -44,7 +44,7 @@ from services.common.cpu import custom_slices, set_slice
 __all__ = ["ARMS", "main"]
 
 CPU_CGROUP = Path("/sys/fs/cgroup/cpu")  # the cgroup v1 cpu controller, where mounted
-SHORT_SLICE_MS = 0.1  # the gateway's default loop_slice_ms
+SHORT_SLICE_MS = 0.1  # [ms] a short slice, as `loop_slice_ms` may ask for
 # arm -> the cpu.shares of the spinners' cgroup (this process's: 1024)
 _SHARES = {"spinners in a cgroup at cpu.shares 1024": 1024,
            "spinners in a cgroup at cpu.shares 110": 110,

@@ -122,11 +122,12 @@ class GatewaySettings(BaseSettings):
         "(gateway.prepare_workers), so that the loop parses only what they cannot take and the "
         "rule service is not called; 0: the loop parses and the rule service decides")
     loop_slice_ms: float = Field(
-        0.1, ge=0, le=100, description="[ms] the CPU slice the event loop's thread asks the "
-        "kernel for (Linux 6.12+; services/common/cpu.py): short, so that on waking it "
-        "preempts a process of its own priority that is computing (an AD stack on the same "
-        "box) instead of waiting out that one's slice; its prepare workers keep the "
-        "kernel's; 0: the kernel's slice")
+        0.0, ge=0, le=100, description="[ms] a CPU slice for the event loop's thread to ask "
+        "the kernel for (Linux 6.12+; services/common/cpu.py), e.g. 0.1: on waking it then "
+        "preempts a process of its own priority that is computing instead of waiting out "
+        "that one's slice (its prepare workers keep the kernel's); 0: the kernel's slice. "
+        "Off by default: in the load test it gained nothing, with or without such a "
+        "process (docs/loadtest.md)")
     prepare_workers_nice: int = Field(
         5, ge=0, le=19, description="with prepare_workers: how many steps below the gateway's "
         "CPU priority they run (in its session: services/common/cpu.py), so that the event "

@@ -535,7 +535,7 @@ def test_a_live_gateway_with_prepare_workers_needs_no_rule_service(tmp_path: Pat
     dead = free_port()  # nothing listens there: a rule call would fail
     args = ["cli.main", "serve", "gateway", "--host", "127.0.0.1", "--port", str(port),
             "--rule-url", f"http://127.0.0.1:{dead}", "--mllm-url", "", "--prepare-workers", "2",
-            "--log-path", str(tmp_path / "d.jsonl")]
+            "--loop-slice-ms", "0.2", "--log-path", str(tmp_path / "d.jsonl")]
     url = f"http://127.0.0.1:{port}"
     want = assess(DecideRequest.model_validate_json(body("car", 0.0, ahead_m=12.0)).scene)
     with live(args, port, timeout_s=60.0) as proc, httpx.Client(base_url=url) as client:
@@ -554,8 +554,8 @@ def test_a_live_gateway_with_prepare_workers_needs_no_rule_service(tmp_path: Pat
         children = [int(p) for p in Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
                     .read_text().split()]
         assert len(children) == 2
-        if custom_slices():  # the event loop's thread asked for a short slice, not its workers
-            assert slice_ms(proc.pid) == GatewaySettings().loop_slice_ms
+        if custom_slices():  # the event loop's thread asked for its slice, not its workers
+            assert slice_ms(proc.pid) == 0.2
             assert [slice_ms(pid) for pid in children] == [slice_ms()] * 2
     end = time.monotonic() + 10.0  # they leave with the gateway
     while any(alive(pid) for pid in children):
