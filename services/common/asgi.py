@@ -4,12 +4,23 @@ and Host/Origin checks): reading a request header, answering with a whole JSON b
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Callable, Iterable, MutableMapping
 from typing import Any
 
-__all__ = ["Scope", "header", "send_body", "send_json"]
+__all__ = ["RECEIVED_AT", "Scope", "header", "receipt_time", "send_body", "send_json"]
 
 Scope = MutableMapping[str, Any]
+# the scope's `state` key under which the HTTP protocol puts when it began reading the
+# request (`time.perf_counter`), before the request waits for the event loop to reach it
+RECEIVED_AT = "dual_aeb.received_at"
+
+
+def receipt_time(scope: Scope, clock: Callable[[], float]) -> float:
+    """When the request was received on `clock`: the protocol's stamp (`RECEIVED_AT`) where
+    it set one and `clock` is `time.perf_counter`, its clock; else now."""
+    stamp = scope.get("state", {}).get(RECEIVED_AT) if clock is time.perf_counter else None
+    return clock() if stamp is None else stamp
 
 
 def header(scope: Scope, name: bytes) -> str | None:

@@ -33,7 +33,7 @@ from starlette.types import Receive, Send
 
 from proto import Limits
 
-from .asgi import Scope, header
+from .asgi import Scope, header, receipt_time
 from .http import is_json, validate_body
 
 __all__ = ["FastPathApp", "JsonFastPath"]
@@ -77,7 +77,7 @@ class JsonFastPath:
         if declared is not None and declared.isdigit() and int(declared) > self._max:
             await self.app(scope, receive, send)  # (413 before reading it)
             return
-        received_at = self._clock()
+        received_at = receipt_time(scope, self._clock)
         chunks: list[bytes] = []
         size, more = 0, True
         while more and size <= self._max:

@@ -30,7 +30,7 @@ from typing import Any, cast
 
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
-from .asgi import Scope, send_json
+from .asgi import RECEIVED_AT, Scope, send_json
 from .connections import ConnectionSettings
 
 __all__ = ["ConnectionSettings", "GuardedHttpProtocol", "RequestLimit", "guarded", "serve",
@@ -42,7 +42,10 @@ _TIMEOUT_408 = (b"HTTP/1.1 408 Request Timeout\r\ncontent-type: text/plain; char
 
 class GuardedHttpProtocol(HttpToolsProtocol):
     """uvicorn's httptools protocol with header and body read timeouts and idle eviction at
-    the connection cap (see the module docstring). `connections` is bound by `serve`."""
+    the connection cap (see the module docstring), which stamps each request's scope with
+    when it began reading it (`asgi.RECEIVED_AT`: a fast path's deadline counts from there,
+    not from when the event loop got round to the app). `connections` is bound by
+    `serve`."""
 
     def __init__(self, *args: Any, connections: ConnectionSettings, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
@@ -94,6 +97,8 @@ class GuardedHttpProtocol(HttpToolsProtocol):
     # -- parser callbacks -------------------------------------------------------------------
     def on_message_begin(self) -> None:
         super().on_message_begin()
+        # received now: the app may start on it only after other ready callbacks
+        self.scope["state"][RECEIVED_AT] = time.perf_counter()
         if self._read_timer is None:  # a request's first byte after an idle keep-alive
             self._arm(self._limits.header_timeout_s)
 

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import asyncio
+import time
 from typing import Any
 
 import pytest
 from pydantic import BaseModel
 
 from proto import DEFAULT_LIMITS
-from services.common.asgi import send_body
+from services.common.asgi import RECEIVED_AT, send_body
 from services.common.fastpath import JsonFastPath
 
 MAX = 64
@@ -117,3 +118,47 @@ def test_a_client_leaving_mid_body_gets_nothing_and_reaches_nothing() -> None:
     fast = _EchoOk(inner)
     assert _call(fast, chunks=(OK[:4], OK[4:]), gone_after=1) is None
     assert inner.seen == []
+
+
+class _Timed(JsonFastPath):
+    """Answers every valid body, keeping the `received_at` it was given."""
+
+    def __init__(self, app: Any, clock: Any = None) -> None:
+        kwargs = {} if clock is None else {"clock": clock}
+        super().__init__(app, path="/v1/x", model=_Ok, limits=DEFAULT_LIMITS, max_body_bytes=MAX,
+                         **kwargs)
+        self.received: list[float] = []
+
+    async def answer(self, scope: Any, parsed: _Ok, received_at: float, send: Any) -> bool:
+        self.received.append(received_at)
+        await send_body(send, 200, b'{"from":"fast"}')
+        return True
+
+
+def _call_stamped(app: Any, stamp: float) -> None:
+    scope = {"type": "http", "path": "/v1/x", "method": "POST",
+             "headers": [(b"content-type", b"application/json")],
+             "state": {RECEIVED_AT: stamp}}
+
+    async def receive() -> dict:
+        return {"type": "http.request", "body": OK, "more_body": False}
+
+    async def send(message: dict) -> None:
+        pass
+
+    asyncio.run(app(scope, receive, send))
+
+
+def test_the_request_counts_from_when_the_protocol_began_reading_it() -> None:
+    # the HTTP protocol stamps the scope (services.common.server.GuardedHttpProtocol): a
+    # request that waited for the event loop is timed from its receipt, not from the app
+    fast = _Timed(_Inner())
+    stamp = time.perf_counter() - 0.02
+    _call_stamped(fast, stamp)
+    assert fast.received == [stamp]
+    assert _call(fast) == (200, b'{"from":"fast"}')  # no stamp: now
+    assert fast.received[1] > stamp + 0.02
+    # a fast path on a clock of its own (a test's) cannot read the protocol's: now, on it
+    own = _Timed(_Inner(), clock=lambda: 7.0)
+    _call_stamped(own, stamp)
+    assert own.received == [7.0]

@@ -14,6 +14,7 @@ from contextlib import contextmanager
 import httpx
 import pytest
 
+from services.common.asgi import RECEIVED_AT
 from services.common.server import ConnectionSettings, RequestLimit, uvicorn_options
 
 REQUEST = b"POST /echo HTTP/1.1\r\nhost: t\r\ncontent-type: application/json\r\n"
@@ -34,6 +35,12 @@ async def _app(scope, receive, send) -> None:
         more = message.get("more_body", False)
     if scope["path"] == "/slow":
         await asyncio.sleep(0.5)
+    if scope["path"] == "/stamp":  # how long before this the protocol began reading it [ms]
+        ago = f"{(time.perf_counter() - scope['state'][RECEIVED_AT]) * 1e3:.3f}".encode()
+        await send({"type": "http.response.start", "status": 200,
+                    "headers": [(b"content-length", str(len(ago)).encode())]})
+        await send({"type": "http.response.body", "body": ago})
+        return
     await send({"type": "http.response.start", "status": 200,
                 "headers": [(b"content-length", b"2")]})
     await send({"type": "http.response.body", "body": b"ok"})
@@ -129,6 +136,20 @@ def test_keep_alive_connections_serve_many_requests_then_idle_out() -> None:
         s.sendall(REQUEST + b"content-length: 2\r\n\r\n{}")
         assert s.recv(4096).startswith(b"HTTP/1.1 200")
         assert _closed_within(s, 3.0) == b""  # idle after its answer: closed, no 408
+
+
+def test_each_request_is_stamped_when_its_first_byte_is_read() -> None:
+    # headers sent, then the body 0.2 s later: the stamp is the headers', on the request's
+    # clock (perf_counter), and each request on a kept-alive connection gets its own
+    with _server(FAST) as port:
+        s = _connect(port)
+        for _ in range(2):
+            s.sendall(REQUEST.replace(b"/echo", b"/stamp") + b"content-length: 2\r\n\r\n")
+            time.sleep(0.2)
+            s.sendall(b"{}")
+            answer = s.recv(4096)
+            assert answer.startswith(b"HTTP/1.1 200")
+            assert 190.0 <= float(answer.split(b"\r\n\r\n", 1)[1]) < 2000.0
 
 
 def test_at_the_connection_cap_the_longest_idle_go_and_a_newcomer_is_served() -> None:
