@@ -64,7 +64,7 @@ from pathlib import Path
 from typing import Any
 
 from proto import Limits
-from services.common.cpu import set_slice
+from services.common.cpu import custom_slices, set_slice
 
 from .prepare import Prepared, prepare
 
@@ -426,7 +426,8 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C stops the gateway; we follow it
     signal.signal(signal.SIGTTOU, signal.SIG_IGN)  # a background group may write the terminal
     os.nice(args.nice)
-    set_slice(0)  # the kernel's slice: the short one the gateway's loop asks for is its own
+    if custom_slices():
+        set_slice(0)  # the kernel's slice: the short one the gateway's loop may ask for is its own
     sock = socket.socket(fileno=args.fd)
     with contextlib.suppress(BrokenPipeError, ConnectionResetError), sock:
         _serve(sock, Limits.model_validate_json(args.limits), args.digest)

@@ -98,7 +98,7 @@ class GuardedHttpProtocol(HttpToolsProtocol):
     def on_message_begin(self) -> None:
         super().on_message_begin()
         # received now: the app may start on it only after other ready callbacks
-        self.scope["state"][RECEIVED_AT] = time.perf_counter()
+        self.scope.setdefault("state", {})[RECEIVED_AT] = time.perf_counter()
         if self._read_timer is None:  # a request's first byte after an idle keep-alive
             self._arm(self._limits.header_timeout_s)
 
