@@ -150,9 +150,10 @@ def _arm(name: str, period_s: float, work_s: float, wakes: int) -> np.ndarray | 
             for spinner in spinners:
                 (group / "cgroup.procs").write_text(str(spinner.pid))
         elif name in _SLICES:
-            if not custom_slices() or not set_slice(_SLICES[name]):
-                return None
-            stack.callback(set_slice, 0.0)
+            if _SLICES[name]:
+                if not custom_slices() or not set_slice(_SLICES[name]):
+                    return None
+                stack.callback(set_slice, 0.0)
             spinners = _spinners(new_session=False, idle=False)
             stack.callback(_stop, spinners)
         elif name != ARMS[0]:

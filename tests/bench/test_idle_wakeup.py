@@ -32,6 +32,7 @@ def test_each_arm_is_a_row_and_its_spinners_are_gone(capsys: pytest.CaptureFixtu
     # the short-slice arm runs where the kernel takes one, and gives this thread its own back
     short = next(arm for arm in idle_wakeup.ARMS if arm.endswith("ms slice"))
     assert measured_row(rows, short) == custom_slices()
+    assert measured_row(rows, "normal spinners in this session")  # the kernel's slice: anywhere
     assert slice_ms() == own_slice
     # the cgroup arms run only where groups can be made, leave none behind and put this
     # process back in its own
