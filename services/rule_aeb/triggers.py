@@ -79,11 +79,13 @@ def _from_behind(ego_pose: Sequence[float], agent_xy: np.ndarray, rear_angle: fl
     return along < math.cos(rear_angle) * np.abs(gap)
 
 
-def _refine(ego: EgoRollout, agents: AgentRollout, agent_idcs: np.ndarray, step: int
-            ) -> np.ndarray:
+def _refine(ego: EgoRollout, agents: AgentRollout, agent_idcs: np.ndarray, step: int,
+            ego_half: complex, agent_halves: np.ndarray) -> np.ndarray:
     """Contact times in (t_{step-1}, t_step]: the first of `_REFINE_SAMPLES` sub-steps whose
     linearly interpolated poses overlap, all tested in one batch in the frames of the ego's
-    sub-step poses (`overlap_in_frame`, as `boxes_overlap` would from the world poses)."""
+    sub-step poses (`overlap_in_frame`, as `boxes_overlap` would from the world poses).
+    `ego_half`, `agent_halves`: half length + i half width of the ego and of the agents
+    `agent_idcs`."""
     frac = _REFINE_FRACTIONS  # (r,)
     e0, e1 = ego.poses[step - 1], ego.poses[step]
     e_x, e_y, e_h = (e0[:, None] + frac * (e1 - e0)[:, None])  # (3, r) by PoseIdx
@@ -95,10 +97,9 @@ def _refine(ego: EgoRollout, agents: AgentRollout, agent_idcs: np.ndarray, step:
     a_h = heading[0, :, None] + frac * (heading[1] - heading[0])[:, None]
     gap = np.empty(a_x.shape, dtype=np.complex128)
     gap.real, gap.imag = a_x - e_x, a_y - e_y
-    half_b = 0.5 * agents.length[agent_idcs] + 0.5j * agents.width[agent_idcs]  # (m,)
     overlap_mask = overlap_in_frame(
         (gap * np.exp(-1j * e_h)).ravel(), np.exp(1j * (a_h - e_h)).ravel(),
-        0.5 * ego.length + 0.5j * ego.width, np.repeat(half_b, len(frac))
+        ego_half, np.repeat(agent_halves, len(frac))
     ).reshape(a_x.shape)
     overlap_mask[:, -1] = True  # the step itself overlaps
     first_sub = overlap_mask.argmax(axis=1)  # (m,)
@@ -285,5 +286,6 @@ def evaluate_triggers(ego: EgoRollout, sweep: EgoSweep, agents: AgentRollout,
         contact_time[collided_mask] = ego.times[first_step[collided_mask]]
         if step > 0:
             at_step_idcs = (first_step == step).nonzero()[0]
-            contact_time[at_step_idcs] = _refine(ego, agents, at_step_idcs, step)
+            contact_time[at_step_idcs] = _refine(ego, agents, at_step_idcs, step,
+                                                 sweep.half_size, half_sizes[at_step_idcs])
     return Triggers(collision, ttc, contact_time, off_area, hit=True)
