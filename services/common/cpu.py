@@ -90,14 +90,19 @@ def slice_ms(tid: int = 0) -> float | None:
 def custom_slices() -> bool:
     """Whether this kernel runs a thread in the slice it asks for (Linux 6.12+, on a machine
     whose system call numbers `set_slice` knows)."""
-    if not sys.platform.startswith("linux") or platform.machine() not in _SCHED_CALLS:
+    if _known_calls() is None:
         return False
     major, minor = (int(part) for part in platform.release().split("-")[0].split(".")[:2])
     return (major, minor) >= (6, 12)
 
 
+def _known_calls() -> tuple[int, int] | None:
+    """(sched_setattr, sched_getattr) on this Linux machine; None elsewhere."""
+    return _SCHED_CALLS.get(platform.machine()) if sys.platform.startswith("linux") else None
+
+
 def _sched_calls() -> tuple[int, int] | None:
-    call = _SCHED_CALLS.get(platform.machine()) if sys.platform.startswith("linux") else None
+    call = _known_calls()
     if call is None:
         print(f"cpu slice: no sched_setattr known on {sys.platform} {platform.machine()}; "
               "the thread keeps the kernel's slice", file=sys.stderr)
