@@ -53,13 +53,17 @@ class _EchoOk(JsonFastPath):
 def _call(app: Any, *, path: str = "/v1/x", method: str = "POST",
           content_type: bytes | None = b"application/json",
           chunks: tuple[bytes, ...] = (OK,), declared: int | None = None,
-          gone_after: int | None = None) -> tuple[int, bytes] | None:
+          gone_after: int | None = None, state: dict | None = None
+          ) -> tuple[int, bytes] | None:
     """(status, body) of the answer; None when nothing was sent. `declared`: a
-    Content-Length header; `gone_after`: the client leaves after that many chunks."""
+    Content-Length header; `gone_after`: the client leaves after that many chunks; `state`:
+    the scope's, as the HTTP protocol sets it."""
     headers = [] if content_type is None else [(b"content-type", content_type)]
     if declared is not None:
         headers.append((b"content-length", str(declared).encode()))
     scope = {"type": "http", "path": path, "method": method, "headers": headers}
+    if state is not None:
+        scope["state"] = state
     pending = [{"type": "http.request", "body": c, "more_body": i < len(chunks) - 1}
                for i, c in enumerate(chunks)][:gone_after]
     sent: list[dict] = []
@@ -123,10 +127,9 @@ def test_a_client_leaving_mid_body_gets_nothing_and_reaches_nothing() -> None:
 class _Timed(JsonFastPath):
     """Answers every valid body, keeping the `received_at` it was given."""
 
-    def __init__(self, app: Any, clock: Any = None) -> None:
-        kwargs = {} if clock is None else {"clock": clock}
+    def __init__(self, app: Any, clock: Any = time.perf_counter) -> None:
         super().__init__(app, path="/v1/x", model=_Ok, limits=DEFAULT_LIMITS, max_body_bytes=MAX,
-                         **kwargs)
+                         clock=clock)
         self.received: list[float] = []
 
     async def answer(self, scope: Any, parsed: _Ok, received_at: float, send: Any) -> bool:
@@ -135,30 +138,16 @@ class _Timed(JsonFastPath):
         return True
 
 
-def _call_stamped(app: Any, stamp: float) -> None:
-    scope = {"type": "http", "path": "/v1/x", "method": "POST",
-             "headers": [(b"content-type", b"application/json")],
-             "state": {RECEIVED_AT: stamp}}
-
-    async def receive() -> dict:
-        return {"type": "http.request", "body": OK, "more_body": False}
-
-    async def send(message: dict) -> None:
-        pass
-
-    asyncio.run(app(scope, receive, send))
-
-
 def test_the_request_counts_from_when_the_protocol_began_reading_it() -> None:
     # the HTTP protocol stamps the scope (services.common.server.GuardedHttpProtocol): a
     # request that waited for the event loop is timed from its receipt, not from the app
     fast = _Timed(_Inner())
     stamp = time.perf_counter() - 0.02
-    _call_stamped(fast, stamp)
+    _call(fast, state={RECEIVED_AT: stamp})
     assert fast.received == [stamp]
     assert _call(fast) == (200, b'{"from":"fast"}')  # no stamp: now
     assert fast.received[1] > stamp + 0.02
     # a fast path on a clock of its own (a test's) cannot read the protocol's: now, on it
     own = _Timed(_Inner(), clock=lambda: 7.0)
-    _call_stamped(own, stamp)
+    _call(own, state={RECEIVED_AT: stamp})
     assert own.received == [7.0]
