@@ -9,7 +9,10 @@ into a temporary package (the revision's `proto/scene.py` comes along as the pac
 `_rev_scene` module, for a core that imports helpers from it), or `--baseline-path`, a
 directory that is such a package. Both cores assess the same validated scenes in the same
 process: `bench.scenes.road_scene(agents, seed)` for seeds 0 .. seeds - 1, once with a
-6-point prediction on half the agents and once without. Each round times `--calls` calls of
+6-point prediction on half the agents and once without, and the load test's scenes
+(`bench.scenes.loadtest_scenes`: its hazard and clear layouts over their cycle, and copies
+of them with every agent's pose, speed and yaw rate perturbed, which reach contacts at any
+step and turning agents). Each round times `--calls` calls of
 one core, then of the other, cycling through a case's scenes; the order swaps every round, so
 that both cores see the same moments of a shared, noisy machine. Per case the table gives
 each core's median call time over all rounds, their ratio (this core / baseline), and the
@@ -39,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.rule_latency import machine
-from bench.scenes import road_scene
+from bench.scenes import loadtest_scenes, road_scene
 from proto import RuleDecision, Scene
 from services.rule_aeb import RuleConfig
 from services.rule_aeb.decide import assess
@@ -106,12 +109,16 @@ def check_same_decisions(cases: dict[str, list[Scene]], baseline: Assess, curren
                                  f"  current  {new}")
 
 
-def _time_calls(work: Assess, scenes: list[Scene], calls: int, start: int) -> list[float]:
-    """[s] per call, `calls` calls cycling through `scenes` from index `start`."""
+def _time_calls(work: Assess, scenes: list[Scene], calls: int, start: int,
+                pause_s: float = 0.0) -> list[float]:
+    """[s] per call, `calls` calls cycling through `scenes` from index `start`, each after
+    sleeping `pause_s` (none at 0)."""
     samples = []
     clock = time.perf_counter
     for k in range(start, start + calls):
         scene = scenes[k % len(scenes)]
+        if pause_s:
+            time.sleep(pause_s)
         t0 = clock()
         work(scene)
         samples.append(clock() - t0)
@@ -119,7 +126,7 @@ def _time_calls(work: Assess, scenes: list[Scene], calls: int, start: int) -> li
 
 
 def paired(cases: dict[str, list[Scene]], baseline: Assess, current: Assess, rounds: int,
-           calls: int) -> dict[str, dict[str, list]]:
+           calls: int, pause_s: float = 0.0) -> dict[str, dict[str, list]]:
     """Per case: every call's time per core, and each round's ratio of medians."""
     cores = {"baseline": baseline, "current": current}
     results = {case: {"baseline": [], "current": [], "ratios": []} for case in cases}
@@ -134,7 +141,7 @@ def paired(cases: dict[str, list[Scene]], baseline: Assess, current: Assess, rou
             for case, scenes in cases.items():
                 medians = {}
                 for name in order:
-                    samples = _time_calls(cores[name], scenes, calls, r * calls)
+                    samples = _time_calls(cores[name], scenes, calls, r * calls, pause_s)
                     results[case][name] += samples
                     medians[name] = statistics.median(samples)
                 results[case]["ratios"].append(medians["current"] / medians["baseline"])
@@ -167,6 +174,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, default=8, help="scenes per case")
     parser.add_argument("--rounds", type=int, default=300)
     parser.add_argument("--calls", type=int, default=10, help="calls per core per round")
+    parser.add_argument("--loadtest-steps", type=int, default=100,
+                        help="scenes per load-test layout over its cycle")
+    parser.add_argument("--pause-ms", type=float, default=0.0,
+                        help="sleep this long before each timed call: the cost of a call "
+                        "after the CPU idled or ran something else, as between a "
+                        "deployment's requests (0: calls back to back)")
     parser.add_argument("--new-config", default=None,
                         help="RuleConfig JSON for this checkout's core (default: its defaults)")
     parser.add_argument("--max-ratio", type=float, default=None,
@@ -181,17 +194,20 @@ def main(argv: list[str] | None = None) -> int:
     cases = {f"{args.agents} agents, predictions on half":
              [road_scene(args.agents, seed=s, predictions=True) for s in range(args.seeds)],
              f"{args.agents} agents, no predictions":
-             [road_scene(args.agents, seed=s, predictions=False) for s in range(args.seeds)]}
+             [road_scene(args.agents, seed=s, predictions=False) for s in range(args.seeds)],
+             **loadtest_scenes(args.loadtest_steps)}
 
     with _baseline(args) as (baseline, label):
         check_same_decisions(cases, baseline, current)
         load_before = os.getloadavg()[0]
-        results = paired(cases, baseline, current, args.rounds, args.calls)
+        results = paired(cases, baseline, current, args.rounds, args.calls,
+                         args.pause_ms / 1e3)
         load_after = os.getloadavg()[0]
 
     print(f"Paired rule core: current checkout / baseline {label}; {machine()}, numpy "
           f"{np.__version__}; load average {load_before:.1f} -> {load_after:.1f}; "
-          f"{args.rounds} rounds x {args.calls} calls per core and case, alternating; "
+          f"{args.rounds} rounds x {args.calls} calls per core and case, alternating, "
+          f"{'back to back' if not args.pause_ms else f'each after a {args.pause_ms:g} ms sleep'}; "
           f"decisions identical on all {sum(map(len, cases.values()))} scenes")
     print()
     print("| case | baseline p50 (ms) | current p50 (ms) | ratio | per-round ratio median "

@@ -9,7 +9,7 @@ import numpy as np
 
 from proto import Agent, Ego, PlanPoint, PredictedPose, Scene
 
-__all__ = ["road_scene"]
+__all__ = ["loadtest_scenes", "road_scene"]
 
 LANES_Y = (-7.0, -3.5, 0.0, 3.5, 7.0)  # [m] lane centres; y > 0 carries oncoming traffic
 SIDEWALK_Y = 10.5  # [m]
@@ -54,3 +54,28 @@ def road_scene(n_agents: int, seed: int = 0, ego_speed: float = 12.0,
     road = [[[-80.0, -12.0], [200.0, -12.0], [200.0, 12.0], [-80.0, 12.0]]]
     return Scene(ego=Ego(speed=ego_speed, length=4.9, width=1.9, wheelbase=2.9),
                  agents=agents, plan=plan, drivable_area=road)
+
+
+def loadtest_scenes(steps: int, seed: int = 7) -> dict[str, list[Scene]]:
+    """The load test's scenes (`bench.loadtest.scenes`): `steps` of each layout spread over
+    its cycle, and the hazard layout's with every agent's position, heading, speed and yaw
+    rate perturbed (seeded), so that contacts fall at any step and some agents turn."""
+    from bench.loadtest.scenes import CYCLE_S, Layout, scene_at
+
+    cases = {f"load test {kind} layout": [Scene.model_validate(scene_at(Layout(kind, 0),
+                                                                         k * CYCLE_S / steps))
+                                          for k in range(steps)]
+             for kind in ("hazard", "clear")}
+    rng = np.random.default_rng(seed)
+    perturbed = []
+    for scene in cases["load test hazard layout"]:
+        raw = scene.model_dump()
+        for agent in raw["agents"]:
+            agent["x"] += float(rng.uniform(-3, 3))
+            agent["y"] += float(rng.uniform(-2, 2))
+            agent["heading"] += float(rng.uniform(-0.6, 0.6))
+            agent["speed"] = max(0.0, agent["speed"] + float(rng.uniform(-5, 5)))
+            agent["yaw_rate"] = float(rng.uniform(-0.3, 0.3)) if rng.random() < 0.5 else 0.0
+        perturbed.append(Scene.model_validate(raw))
+    cases["load test hazard layout, perturbed"] = perturbed
+    return cases

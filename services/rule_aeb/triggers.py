@@ -16,9 +16,10 @@ stay wholly outside D over the whole rollout: a constant-velocity projection tha
 road on a curve must not brake for cars parked off it. C_t is never filtered by D: if the
 plan itself drives into something, that is a collision wherever it is.
 
-Every geometric test runs on batched arrays, in three stages: agents whose whole rollout
-stays clear of the ego's swept bounding box are dropped; bounding circles filter the
-(agent, step[, offset]) pairs; the exact separating-axis test decides the rest.
+Every geometric test runs on batched arrays, in three stages: in a crowded scene, agents
+whose whole rollout stays clear of the ego's swept bounding box are dropped; bounding
+circles filter the (agent, step[, offset]) pairs; the exact separating-axis test decides the
+rest.
 """
 
 from __future__ import annotations
@@ -42,6 +43,8 @@ __all__ = ["EgoSweep", "Triggers", "evaluate_triggers", "n_offsets", "nearby_age
 
 _REFINE_SAMPLES = 16  # contact time resolution within a step: dt / 16
 _REFINE_FRACTIONS = frozen(np.arange(1, _REFINE_SAMPLES + 1) / _REFINE_SAMPLES)[0]
+BROAD_PHASE_MIN_AGENTS = 64  # fewer agents than this skip the reach boxes: they cost more than
+#                              rolling out and testing the agents they would drop (docs/rule.md)
 TOUCH = 1e-8  # [m] slack of the pre-filters, above the separating-axis test's 1e-9 tolerance
 
 
@@ -196,19 +199,22 @@ def nearby_agents(ego: EgoRollout, sweep: EgoSweep, table: AgentTable,
                   config: RuleConfig) -> np.ndarray:
     """The broad phase: indices of the agents that can come near the ego at all.
 
-    An agent counts when its conservative bounding box over the whole rollout (plus the
-    projection offsets) meets the box swept by the ego and its constant-velocity
-    projections, and it is not behind the ego now.
+    An agent counts when it is not behind the ego now and, in a scene of at least
+    `BROAD_PHASE_MIN_AGENTS` agents, its conservative bounding box over the whole rollout
+    (plus the projection offsets) meets the box swept by the ego and its constant-velocity
+    projections. The box test is exact to skip: it drops only agents that no pair of the
+    narrow phase would find close.
     """
     if len(table.state) == 0:
         return np.zeros(0, dtype=int)
-    margin = sweep.radius + TOUCH  # touching counts: keep exact contacts out of rounding
-    box = reach_bounds(table, sweep.span)
-    x, y, half_x, half_y = sweep.box
-    near_mask = np.abs(box.x - x) <= box.half_x + (half_x + margin)
-    near_mask &= np.abs(box.y - y) <= box.half_y + (half_y + margin)
-    near_mask &= ~_from_behind(ego.rows[0], table.state[:, StateIdx.POSITION],
-                               math.radians(config.rear_angle_deg))
+    near_mask = ~_from_behind(ego.rows[0], table.state[:, StateIdx.POSITION],
+                              math.radians(config.rear_angle_deg))
+    if len(table.state) >= BROAD_PHASE_MIN_AGENTS:
+        margin = sweep.radius + TOUCH  # touching counts: keep exact contacts out of rounding
+        box = reach_bounds(table, sweep.span)
+        x, y, half_x, half_y = sweep.box
+        near_mask &= np.abs(box.x - x) <= box.half_x + (half_x + margin)
+        near_mask &= np.abs(box.y - y) <= box.half_y + (half_y + margin)
     return near_mask.nonzero()[0]
 
 

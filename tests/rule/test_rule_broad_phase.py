@@ -5,16 +5,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import rule_scenes
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from test_rule_properties import agents as agent_strategy
 from test_rule_properties import scenes
 
-from proto import Scene
+from proto import Agent, Scene
 from services.rule_aeb import RuleConfig, assess
 from services.rule_aeb import decide as decide_module
 from services.rule_aeb import triggers as triggers_module
 from services.rule_aeb.agents import pack_agents, reach_bounds, rollout_table
+from services.rule_aeb.ego import rollout_ego
 from services.rule_aeb.geometry import box_corners
 
 
@@ -35,10 +37,18 @@ def test_reach_bounds_hold_every_rolled_out_box(agents: tuple, horizon: float) -
     assert np.all(corners.max(axis=(1, 2)) <= hi + 1e-6)
 
 
+@pytest.fixture()
+def broad_phase_always(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The reach boxes tested in every scene, however few its agents."""
+    monkeypatch.setattr(triggers_module, "BROAD_PHASE_MIN_AGENTS", 0)
+
+
 @settings(max_examples=80, deadline=None)
 @given(scenes())
 def test_the_broad_phase_never_changes_a_decision(scene: Scene) -> None:
-    filtered = assess(scene)
+    with pytest.MonkeyPatch.context() as patch:  # the reach boxes tested however few agents
+        patch.setattr(triggers_module, "BROAD_PHASE_MIN_AGENTS", 0)
+        filtered = assess(scene)
 
     def everyone(ego, sweep, table, config):  # noqa: ANN001, ANN202  (no broad phase at all)
         idcs = np.arange(len(table.state))
@@ -53,18 +63,34 @@ def test_the_broad_phase_never_changes_a_decision(scene: Scene) -> None:
     assert filtered.model_dump(exclude=keys) == unfiltered.model_dump(exclude=keys)
 
 
-def test_far_agents_are_dropped() -> None:
-    from rule_scenes import scene, vehicle
-
-    from services.rule_aeb.ego import rollout_ego
-
-    sc = scene(10.0, [vehicle("near", 20.0, 0.0), vehicle("far", 300.0, 0.0),
-                      vehicle("beside", 10.0, 40.0), vehicle("behind", -30.0, 0.0)])
+def _nearby_ids(agents: list[Agent]) -> list[str]:
+    sc = rule_scenes.scene(10.0, agents)
     config = RuleConfig()
     ego = rollout_ego(sc, config)
     near = triggers_module.nearby_agents(ego, triggers_module.sweep_ego(ego, config),
                                          pack_agents(sc.agents), config)
-    assert [sc.agents[i].id for i in near] == ["near"]
+    return [sc.agents[i].id for i in near]
+
+
+def _near_far_beside_behind() -> list[Agent]:
+    vehicle = rule_scenes.vehicle
+    return [vehicle("near", 20.0, 0.0), vehicle("far", 300.0, 0.0),
+            vehicle("beside", 10.0, 40.0), vehicle("behind", -30.0, 0.0)]
+
+
+def test_far_agents_are_dropped(broad_phase_always: None) -> None:
+    assert _nearby_ids(_near_far_beside_behind()) == ["near"]
+
+
+def test_a_scene_with_few_agents_keeps_all_but_those_behind() -> None:
+    assert len(_near_far_beside_behind()) < triggers_module.BROAD_PHASE_MIN_AGENTS
+    assert _nearby_ids(_near_far_beside_behind()) == ["near", "far", "beside"]
+
+
+def test_a_crowded_scene_drops_the_far_agents() -> None:
+    crowd = [rule_scenes.vehicle(f"far-{i}", 300.0 + 10 * i, 0.0)
+             for i in range(triggers_module.BROAD_PHASE_MIN_AGENTS)]
+    assert _nearby_ids([*_near_far_beside_behind(), *crowd]) == ["near"]
 
 
 @settings(max_examples=300, deadline=None)
