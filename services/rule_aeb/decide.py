@@ -33,6 +33,7 @@ from proto.scene import ring_polygon
 from .agents import pack_agents, rollout_table
 from .config import RuleConfig
 from .ego import rollout_ego, time_grid
+from .geometry import convex_edges
 from .prompt import aeb_prompt
 from .triggers import Triggers, evaluate_triggers, n_offsets, nearby_agents, sweep_ego
 
@@ -104,7 +105,10 @@ def assess(scene: Scene, config: RuleConfig | None = None) -> RuleDecision:
     table = pack_agents(scene.agents)
     nearby = nearby_agents(ego, sweep, table, config)  # (m,) indices into scene.agents
     area = drivable_area(scene)
-    trig = evaluate_triggers(ego, sweep, rollout_table(table, nearby, grid), config, area)
+    area_edges = convex_edges(scene.drivable_area[0]) \
+        if scene.drivable_area and len(scene.drivable_area) == 1 else None
+    trig = evaluate_triggers(ego, sweep, rollout_table(table, nearby, grid), config, area,
+                             area_edges)
 
     exit_steps = trig.off_area_steps.nonzero()[0]
     exit_time = float(ego.times[exit_steps[0]]) if len(exit_steps) else None

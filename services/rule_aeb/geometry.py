@@ -12,13 +12,16 @@ the arbitrary polygons (the drivable area), and the tests check this function ag
 
 from __future__ import annotations
 
+import functools
+import math
 from collections.abc import Iterable, Sequence
 
 import numpy as np
 
 from .arrays import as_complex, as_pairs
 
-__all__ = ["PoseIdx", "bounds", "box_corners", "boxes_overlap", "overlap_in_frame"]
+__all__ = ["ConvexEdges", "PoseIdx", "bounds", "box_corners", "boxes_overlap", "convex_edges",
+           "inside_convex", "overlap_in_frame"]
 
 
 class PoseIdx:
@@ -101,3 +104,42 @@ def boxes_overlap(poses_a: np.ndarray, length_a: np.ndarray | float, width_a: np
                                 half_a, half_b)
     rel, turn, half_a, half_b = (np.ascontiguousarray(part).ravel() for part in parts)
     return overlap_in_frame(rel, turn, half_a, half_b).reshape(parts[0].shape)
+
+
+ConvexEdges = tuple[tuple[float, float, float, float], ...]  # (x0, y0, dx, dy) per edge
+
+
+def convex_edges(ring: Sequence[Sequence[float]]) -> ConvexEdges | None:
+    """A ring's edges as (start x, start y, unit direction x, y), counter-clockwise, when the
+    ring is convex; None when it is not. Cached by its vertices: a map's drivable area recurs
+    request after request."""
+    return _convex_edges(tuple(map(tuple, ring)))
+
+
+@functools.lru_cache(maxsize=256)
+def _convex_edges(vertices: tuple[tuple[float, ...], ...]) -> ConvexEdges | None:
+    points = list(vertices[:-1] if vertices[0] == vertices[-1] else vertices)
+    if sum(x0 * y1 - x1 * y0 for (x0, y0), (x1, y1)
+           in zip(points, points[1:] + points[:1], strict=True)) < 0:
+        points.reverse()  # counter-clockwise: the inside lies to the left of every edge
+    edges = []
+    for (x0, y0), (x1, y1) in zip(points, points[1:] + points[:1], strict=True):
+        length = math.hypot(x1 - x0, y1 - y0)
+        if length > 0.0:
+            edges.append((x0, y0, (x1 - x0) / length, (y1 - y0) / length))
+    for (_, _, ax, ay), (_, _, bx, by) in zip(edges, edges[1:] + edges[:1], strict=True):
+        if ax * by - ay * bx < 0.0:  # a right turn: not convex
+            return None
+    return tuple(edges)
+
+
+def inside_convex(edges: ConvexEdges, points: Iterable[tuple[float, float]],
+                  margin: float) -> bool:
+    """True when every point lies at least `margin` [m] inside the convex ring of `edges`.
+    Plain Python on a few points: a quick test that, with a margin well above rounding,
+    never says inside where shapely would not."""
+    for x, y in points:
+        for x0, y0, dx, dy in edges:
+            if dx * (y - y0) - dy * (x - x0) < margin:
+                return False
+    return True

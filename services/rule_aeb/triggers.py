@@ -36,7 +36,7 @@ from .agents import AgentRollout, AgentTable, StateIdx, reach_bounds
 from .arrays import as_complex, frozen, windows
 from .config import RuleConfig
 from .ego import EgoRollout
-from .geometry import PoseIdx, bounds, box_corners, overlap_in_frame
+from .geometry import ConvexEdges, PoseIdx, bounds, box_corners, inside_convex, overlap_in_frame
 
 __all__ = ["EgoSweep", "Triggers", "evaluate_triggers", "n_offsets", "nearby_agents",
            "sweep_ego"]
@@ -45,6 +45,7 @@ _REFINE_SAMPLES = 16  # contact time resolution within a step: dt / 16
 _REFINE_FRACTIONS = frozen(np.arange(1, _REFINE_SAMPLES + 1) / _REFINE_SAMPLES)[0]
 BROAD_PHASE_MIN_AGENTS = 64  # fewer agents than this skip the reach boxes: they cost more than
 #                              rolling out and testing the agents they would drop (docs/rule.md)
+AREA_MARGIN = 1e-6  # [m] the quick convex-area test's margin, far above its rounding
 TOUCH = 1e-8  # [m] slack of the pre-filters, above the separating-axis test's 1e-9 tolerance
 
 
@@ -109,26 +110,36 @@ def _refine(ego: EgoRollout, agents: AgentRollout, agent_idcs: np.ndarray, step:
     return ego.times[step - 1] + frac[first_sub] * (ego.times[step] - ego.times[step - 1])
 
 
-def _off_area(ego: EgoRollout, area: shapely.Geometry | None) -> np.ndarray:
-    """Steps whose ego footprint is not covered by the drivable area."""
+def _off_area(ego: EgoRollout, area: shapely.Geometry | None,
+              area_edges: ConvexEdges | None) -> np.ndarray:
+    """Steps whose ego footprint is not covered by the drivable area (`area_edges`: the
+    area's edges when it is one convex ring, else None)."""
     if area is None:
         return np.zeros(len(ego.times), dtype=bool)
     reach = 0.5 * math.hypot(ego.length, ego.width)
     x_min, y_min, x_max, y_max = ego.box
-    if shapely.covered_by(shapely.box(x_min - reach, y_min - reach, x_max + reach,
-                                      y_max + reach), area):
+    x_min, y_min, x_max, y_max = x_min - reach, y_min - reach, x_max + reach, y_max + reach
+    if area_edges is not None and inside_convex(
+            area_edges, ((x_min, y_min), (x_max, y_min), (x_max, y_max), (x_min, y_max)),
+            AREA_MARGIN):
+        return np.zeros(len(ego.times), dtype=bool)  # the swept box is well inside the road
+    if shapely.covered_by(shapely.box(x_min, y_min, x_max, y_max), area):
         return np.zeros(len(ego.times), dtype=bool)  # the whole swept box is on the road
     corners = box_corners(ego.poses, ego.length, ego.width)  # (n_steps, 4, 2)
     return ~shapely.covered_by(shapely.polygons(corners), area)
 
 
-def _offroad(agents: AgentRollout, idcs: np.ndarray, area: shapely.Geometry) -> np.ndarray:
+def _offroad(agents: AgentRollout, idcs: np.ndarray, area: shapely.Geometry,
+             area_edges: ConvexEdges | None) -> np.ndarray:
     """True for agents (of `idcs`) whose boxes stay wholly outside `area` the whole time:
     the convex hull of all their boxes misses it. An agent whose centre lies inside the area
     now is not (its box meets the area), and needs no hull. Only run for agents with a TTC
     hit."""
     offroad_mask = np.zeros(len(idcs), dtype=bool)
     centre = agents.where[0, idcs]  # (k,) complex, at time 0
+    if area_edges is not None and inside_convex(
+            area_edges, ((z.real, z.imag) for z in centre.tolist()), AREA_MARGIN):
+        return offroad_mask  # every centre well inside the road
     outside_mask = ~shapely.contains_xy(area, centre.real, centre.imag)
     if outside_mask.any():
         rest = idcs[outside_mask]
@@ -228,9 +239,12 @@ def _no_hits(n_agents: int, n_steps: int) -> tuple[np.ndarray, np.ndarray, np.nd
 
 
 def evaluate_triggers(ego: EgoRollout, sweep: EgoSweep, agents: AgentRollout,
-                      config: RuleConfig, area: shapely.Geometry | None) -> Triggers:
+                      config: RuleConfig, area: shapely.Geometry | None,
+                      area_edges: ConvexEdges | None = None) -> Triggers:
     """C_t and TTC_t for the agents given (usually `nearby_agents`' rollouts); `agents`
-    must cover times 0 .. (n_steps + n_offsets) dt.
+    must cover times 0 .. (n_steps + n_offsets) dt. `area_edges`: the drivable area's edges
+    when it is one convex ring (`geometry.convex_edges`), for a quicker test of the ego's
+    sweep against it.
 
     The pairs (agent, step t, offset d) compare the ego projected from step t by d with
     the agent at t + d (d = 0 is C_t), in the frame of the ego at step t, where the
@@ -240,7 +254,7 @@ def evaluate_triggers(ego: EgoRollout, sweep: EgoSweep, agents: AgentRollout,
     """
     n_agents = len(agents.sizes)
     n_steps = len(ego.times)
-    off_area = _off_area(ego, area)
+    off_area = _off_area(ego, area, area_edges)
     if n_agents == 0:
         return Triggers(*_no_hits(n_agents, n_steps), off_area, hit=False)
     # each agent's centre in the frame of the ego projected from step k by offset j, at
@@ -278,7 +292,7 @@ def evaluate_triggers(ego: EgoRollout, sweep: EgoSweep, agents: AgentRollout,
         offroad_mask = np.zeros(n_agents, dtype=bool)
         offroad_mask[agent_idcs[ttc_mask]] = True  # marks the agents with a TTC hit,
         ttc_agent_idcs = offroad_mask.nonzero()[0]  # listed ascending, then their verdicts:
-        offroad_mask[ttc_agent_idcs] = _offroad(agents, ttc_agent_idcs, area)
+        offroad_mask[ttc_agent_idcs] = _offroad(agents, ttc_agent_idcs, area, area_edges)
         ttc_mask &= ~offroad_mask[agent_idcs]
     # the smallest offset per (agent, step); where C_t holds TTC_t is 0, and C_t covers it
     np.minimum.at(ttc, (agent_idcs[ttc_mask], step_idcs[ttc_mask]),

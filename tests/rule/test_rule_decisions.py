@@ -271,18 +271,23 @@ def test_a_rear_angle_of_180_degrees_leaves_no_agent_behind() -> None:
     assert decision.time_to_collision == pytest.approx(3.3 / 15.0, abs=TOL)
 
 
+@pytest.mark.parametrize("with_edges", [False, True])
 def test_the_off_road_filter_builds_hulls_only_for_agents_centred_off_the_area(
-        monkeypatch: pytest.MonkeyPatch) -> None:
+        monkeypatch: pytest.MonkeyPatch, with_edges: bool) -> None:
     """`_offroad` on three agents over a 10 x 4 m road: one centred on it (never off-road,
     no hull built), one parked beside it (off-road), one beside it now that drives onto it
-    (not off-road: its hull meets the road)."""
+    (not off-road: its hull meets the road). Given the road's convex edges, an agent
+    centred well inside it needs no shapely call at all."""
     import numpy as np
     import shapely
 
     from services.rule_aeb import triggers
     from services.rule_aeb.agents import AgentRollout
+    from services.rule_aeb.geometry import convex_edges
 
-    road = shapely.box(0.0, -2.0, 10.0, 2.0)
+    ring = [[0.0, -2.0], [10.0, -2.0], [10.0, 2.0], [0.0, 2.0]]
+    road = shapely.polygons(ring)
+    edges = convex_edges(ring) if with_edges else None
     t = np.linspace(0.0, 2.0, 5)[:, None]  # (n_times, 1)
     where = np.hstack([np.full(t.shape, 5.0 + 0.0j), np.full(t.shape, 5.0 + 8.0j),
                        5.0 + (8.0 - 4.0 * t) * 1j])  # (n_times, 3) complex centres
@@ -291,7 +296,13 @@ def test_the_off_road_filter_builds_hulls_only_for_agents_centred_off_the_area(
     real_hull = shapely.convex_hull
     monkeypatch.setattr(shapely, "convex_hull",
                         lambda points: built.append(len(points)) or real_hull(points))
-    assert triggers._offroad(agents, np.array([0, 1, 2]), road).tolist() == [False, True, False]
+    located: list[int] = []
+    real_contains = shapely.contains_xy
+    monkeypatch.setattr(shapely, "contains_xy",
+                        lambda area, x, y: located.append(len(x)) or real_contains(area, x, y))
+    assert triggers._offroad(agents, np.array([0, 1, 2]), road, edges).tolist() == [
+        False, True, False]
     assert built == [2]  # the hulls of the two agents centred off the road, in one call
-    assert triggers._offroad(agents, np.array([0]), road).tolist() == [False]
+    assert triggers._offroad(agents, np.array([0]), road, edges).tolist() == [False]
     assert built == [2]  # no hull for an agent centred on the road
+    assert located == ([3] if with_edges else [3, 1])
