@@ -2,6 +2,7 @@
 
     python -m bench.rule_core_paired [--baseline-rev HEAD | --baseline-path DIR]
                                      [--agents 100] [--seeds 8] [--rounds 300] [--calls 10]
+                                     [--loadtest-steps 100] [--pause-ms 0]
                                      [--new-config JSON] [--max-ratio R]
 
 The baseline is `services/rule_aeb/` at a git revision, extracted with `git show REV:path`
@@ -11,10 +12,11 @@ directory that is such a package. Both cores assess the same validated scenes in
 process: `bench.scenes.road_scene(agents, seed)` for seeds 0 .. seeds - 1, once with a
 6-point prediction on half the agents and once without, and the load test's scenes
 (`bench.scenes.loadtest_scenes`: its hazard and clear layouts over their cycle, and copies
-of them with every agent's pose, speed and yaw rate perturbed, which reach contacts at any
-step and turning agents). Each round times `--calls` calls of
-one core, then of the other, cycling through a case's scenes; the order swaps every round, so
-that both cores see the same moments of a shared, noisy machine. Per case the table gives
+of the hazard ones with every agent's pose, speed and yaw rate perturbed, which bring
+contacts at any step and turning agents). Each round times `--calls` calls of one core,
+then of the other, cycling through a case's scenes; `--pause-ms` sleeps before each call
+(its cost after the CPU idled). The order swaps every round, so that both cores see the
+same moments of a shared, noisy machine. Per case the table gives
 each core's median call time over all rounds, their ratio (this core / baseline), and the
 median and quartiles of the per-round ratios of medians.
 
