@@ -10,7 +10,8 @@ def test_loadtest_scenes_give_both_layouts_and_a_perturbed_copy_of_the_hazard() 
     assert list(cases) == ["load test hazard layout", "load test clear layout",
                            "load test hazard layout, perturbed"]
     assert [len(scenes) for scenes in cases.values()] == [4, 4, 4]
-    hazard, perturbed = cases["load test hazard layout"], cases["load test hazard layout, perturbed"]
+    hazard = cases["load test hazard layout"]
+    perturbed = cases["load test hazard layout, perturbed"]
     for original, moved in zip(hazard, perturbed, strict=True):
         assert [a.id for a in moved.agents] == [a.id for a in original.agents]
         assert all(a.x != b.x and a.heading != b.heading
