@@ -137,7 +137,8 @@ def inside_convex(edges: ConvexEdges, points: Iterable[tuple[float, float]],
                   margin: float) -> bool:
     """True when every point lies at least `margin` [m] inside the convex ring of `edges`.
     Plain Python on a few points: a quick test that, with a margin well above rounding,
-    never says inside where shapely would not."""
+    never says inside where shapely would not. (Safe even for a ring misjudged convex: the
+    points left of every edge of a simple ring, its kernel, all lie inside it.)"""
     for x, y in points:
         for x0, y0, dx, dy in edges:
             if dx * (y - y0) - dy * (x - x0) < margin:
