@@ -80,7 +80,8 @@ def build_service(settings: GatewaySettings, *, rule: RuleClient | None = None,
         rule = HttpRuleClient(settings.rule_url, transport=settings.rule_client,
                               max_connections=settings.rule_max_connections, token=token)
     if mllm is None:
-        mllm = [HttpMllmClient(url, max_connections=settings.mllm_max_inflight, token=token)
+        mllm = [HttpMllmClient(url, max_connections=settings.mllm_max_inflight,
+                               client=settings.mllm_client, token=token)
                 for url in settings.mllm_urls]
     log = open_log(settings)
     local_rule = local_rule or LocalRuleClient.from_environment()

@@ -1,8 +1,9 @@
 """Clients of the rule and MLLM services, behind two small protocols.
 
 The decide core (`gateway.service`) sees only `RuleClient` and `MllmClient`; the HTTP ones
-below pool connections in one `httpx.AsyncClient` each, and `LocalRuleClient` runs the rule
-library in-process (the simulator's and the fallback's path). Exceptions:
+below pool keep-alive connections (`gateway.http11`, or an `httpx.AsyncClient`), and
+`LocalRuleClient` runs the rule library in-process (the simulator's and the fallback's
+path). Exceptions:
 
     UpstreamError                   any failed upstream call
      +-- UpstreamTimeout            no answer within the timeout (or the service's 504)
@@ -14,6 +15,7 @@ library in-process (the simulator's and the fallback's path). Exceptions:
 from __future__ import annotations
 
 import asyncio
+import contextlib
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Protocol
 
@@ -22,12 +24,13 @@ from pydantic import ValidationError
 
 from proto import InferRequest, InferResponse, RuleDecision, Scene
 
-from .http11 import Http11Pool, HttpProtocolError
+from .http11 import Http11Pool, HttpProtocolError, Response
 
 if TYPE_CHECKING:
     from services.rule_aeb.config import RuleConfig
 
 __all__ = [
+    "MLLM_CLIENTS",
     "RULE_TRANSPORTS",
     "TRANSPORT_ERRORS",
     "HttpMllmClient",
@@ -198,6 +201,7 @@ class HttpxTransport:
 
 
 RULE_TRANSPORTS = ("fast", "httpx")  # the gateway's `rule_client` choices
+MLLM_CLIENTS = ("fast", "httpx")  # the gateway's `mllm_client` choices
 
 
 class HttpRuleClient:
@@ -239,42 +243,66 @@ class HttpRuleClient:
 
 
 class HttpMllmClient:
-    """`POST {base_url}/v1/infer`; at most `max_connections` calls at once (one replica)."""
+    """`POST {base_url}/v1/infer`; at most `max_connections` calls at once (one replica).
+
+    `client`: "fast", `gateway.http11` (the default: a call costs the gateway's event loop a
+    fraction of httpx's CPU, and a batch's verdicts arrive together), or "httpx" (also
+    https; `transport`, an httpx transport, is then used if given). Either way the same
+    timeout, status check, error map and parsing."""
 
     def __init__(self, base_url: str, *, max_connections: int = 8,
-                 transport: httpx.AsyncBaseTransport | None = None,
+                 client: str = "fast", transport: httpx.AsyncBaseTransport | None = None,
                  token: str | None = None) -> None:
+        if client not in MLLM_CLIENTS:
+            raise ValueError(f"client {client!r}: one of {MLLM_CLIENTS}")
+        if transport is not None and client != "httpx":
+            raise ValueError("an httpx transport needs client='httpx'")
         self.base_url = base_url.rstrip("/")
-        self._url = self.base_url + "/v1/infer"
-        self._ready_url = self.base_url + "/readyz"
-        self._client = httpx.AsyncClient(
-            limits=httpx.Limits(max_connections=max_connections,
-                                max_keepalive_connections=max_connections),
-            transport=transport, headers=_headers(token))
+        self._pool: Http11Pool | None = None
+        self._client: httpx.AsyncClient | None = None
+        if client == "fast":
+            self._pool = Http11Pool(self.base_url, max_connections=max_connections,
+                                    headers=_auth(token))
+        else:
+            self._client = httpx.AsyncClient(
+                limits=httpx.Limits(max_connections=max_connections,
+                                    max_keepalive_connections=max_connections),
+                transport=transport, headers=_headers(token))
+
+    async def _request(self, method: bytes, path: str, body: bytes | None,
+                       timeout_s: float) -> Response:
+        if self._pool is not None:
+            async with asyncio.timeout(timeout_s):
+                return await self._pool.request(method, path, body)
+        assert self._client is not None
+        response = await self._client.request(method.decode(), self.base_url + path,
+                                              content=body, timeout=timeout_s)
+        return Response(response.status_code, dict(response.headers), response.content)
 
     async def warm_up(self, timeout_s: float = 1.0) -> None:
-        """`GET /readyz` once: a pooled connection and httpx's first-use work (~0.1 s here)
-        are then not in the first call's latency, which the gateway measures."""
-        try:
-            await self._client.get(self._ready_url, timeout=timeout_s)
-        except httpx.HTTPError:
-            pass
+        """`GET /readyz` once: a pooled connection and the client's first-use work (httpx:
+        ~0.1 s here) are then not in the first call's latency, which the gateway measures."""
+        with contextlib.suppress(*TRANSPORT_ERRORS):
+            await self._request(b"GET", "/readyz", None, timeout_s)
 
     async def infer(self, request: InferRequest, *, timeout_s: float) -> InferResponse:
         try:
-            response = await self._client.post(self._url, content=request.model_dump_json(),
-                                               timeout=timeout_s)
-        except httpx.HTTPError as exc:
+            answer = await self._request(b"POST", "/v1/infer",
+                                         request.model_dump_json().encode(), timeout_s)
+        except TRANSPORT_ERRORS as exc:
             raise upstream_error(exc, "MLLM service") from exc
-        _check_status(response.status_code, response.content, "MLLM service",
-                      retry_after="retry-after" in response.headers)
+        _check_status(answer.status, answer.body, "MLLM service",
+                      retry_after="retry-after" in answer.headers)
         try:
-            return InferResponse.model_validate_json(response.content)
+            return InferResponse.model_validate_json(answer.body)
         except ValidationError as exc:
             raise UpstreamFailed(f"MLLM service: answer is not an InferResponse: {exc}") from exc
 
     async def aclose(self) -> None:
-        await self._client.aclose()
+        if self._pool is not None:
+            await self._pool.aclose()
+        if self._client is not None:
+            await self._client.aclose()
 
 
 class LocalRuleClient:

@@ -143,6 +143,10 @@ class GatewaySettings(BaseSettings):
         "fast", description="fast: the minimal keep-alive HTTP/1.1 client (gateway.http11, "
         "a fraction of httpx's CPU per call: bench/rule_transports.py); httpx: "
         "httpx.AsyncClient (also https)")
+    mllm_client: Literal["fast", "httpx"] = Field(
+        "fast", description="the MLLM calls' client, as rule_client: fast: gateway.http11 "
+        "(the event loop's CPU per call a fraction of httpx's: bench/mllm_transports.py); "
+        "httpx: httpx.AsyncClient (also https)")
 
     # the budget
     budget_ms: float = Field(50.0, gt=0, le=60_000,

@@ -1,15 +1,17 @@
-"""A minimal keep-alive HTTP/1.1 POST client on asyncio streams, for the rule-service hot path.
+"""A minimal keep-alive HTTP/1.1 client on asyncio streams, for the gateway's upstream calls.
 
 Why not a library here: `bench/rule_transports.py` measures the rule call through this pool,
 httpx (default and tuned), httpcore and aiohttp; the libraries cost the gateway's process
 several times this pool's CPU per call, against a goal of adding at most 1 ms to a direct
-rule call. This client does only what that path needs: plain `http://`, POST with a body of
-known length, answers framed by Content-Length or chunked, a bounded pool of idle
-connections, and one retry on a fresh connection when a reused one turns out closed by the
-server (the request it carries, `/v1/assess`, is pure, so repeating it is safe). A connection
-whose exchange did not finish cleanly (error, cancellation by a timeout) is closed, never
-reused. It is one `RuleTransport` of `gateway.clients.HttpRuleClient`, beside httpx's
-(`rule_client = "httpx"`), behind the same timeout and error map (`upstream_error`).
+rule call. This client does only what the gateway's calls need: plain `http://`, GET or POST
+with a body of known length, answers framed by Content-Length or chunked, a bounded pool of
+idle connections, and one retry on a fresh connection when a reused one turns out closed by
+the server (what it carries, `/v1/assess`, `/v1/infer` and `/readyz`, is pure, so repeating
+it is safe). A connection whose exchange did not finish cleanly (error, cancellation by a
+timeout) is closed, never reused. It is one `RuleTransport` of
+`gateway.clients.HttpRuleClient` and the transport of `HttpMllmClient`, beside httpx's
+(`rule_client` / `mllm_client = "httpx"`), behind the same timeout and error map
+(`upstream_error`).
 """
 
 from __future__ import annotations
@@ -17,9 +19,10 @@ from __future__ import annotations
 import asyncio
 from collections import deque
 from collections.abc import Callable
+from typing import NamedTuple
 from urllib.parse import urlsplit
 
-__all__ = ["Http11Pool", "HttpProtocolError"]
+__all__ = ["Http11Pool", "HttpProtocolError", "Response"]
 
 MAX_HEADER_BYTES = 64 * 1024
 MAX_BODY_BYTES = 16 * 1024 * 1024
@@ -27,6 +30,15 @@ MAX_BODY_BYTES = 16 * 1024 * 1024
 
 class HttpProtocolError(Exception):
     """The peer's answer is not HTTP/1.1 as expected."""
+
+
+class Response(NamedTuple):
+    """An answer: its status, its headers (names lower-cased, the last of a repeated one) and
+    its body."""
+
+    status: int
+    headers: dict[str, str]
+    body: bytes
 
 
 class _Conn:
@@ -67,9 +79,19 @@ class Http11Pool:
 
         `on_sent` is called once, right after the request is written and before its answer is
         awaited: the caller's own work then overlaps the server's."""
-        head = b"".join((b"POST ", (self._prefix + path).encode(), b" HTTP/1.1\r\nhost: ",
-                         self._host_header, self._extra, b"\r\ncontent-type: ", content_type,
-                         b"\r\ncontent-length: ", str(len(body)).encode(), b"\r\n\r\n"))
+        answer = await self.request(b"POST", path, body, content_type, on_sent=on_sent)
+        return answer.status, answer.body
+
+    async def request(self, method: bytes, path: str, body: bytes | None = None,
+                      content_type: bytes = b"application/json", *,
+                      on_sent: Callable[[], object] | None = None) -> Response:
+        """The `Response` to `method path` (with `body`, if any, as `content_type`); raises
+        as `post` does."""
+        framing = () if body is None else (b"\r\ncontent-type: ", content_type,
+                                           b"\r\ncontent-length: ", str(len(body)).encode())
+        head = b"".join((method, b" ", (self._prefix + path).encode(), b" HTTP/1.1\r\nhost: ",
+                         self._host_header, self._extra, *framing, b"\r\n\r\n"))
+        payload = head if body is None else head + body
         async with self._slots:
             while self._idle:
                 conn = self._idle.pop()
@@ -77,24 +99,24 @@ class Http11Pool:
                     conn.close()
                     continue
                 try:
-                    return await self._exchange(conn, head, body, on_sent)
+                    return await self._exchange(conn, payload, on_sent)
                 except (ConnectionError, asyncio.IncompleteReadError):
                     on_sent = None  # the server closed it while idle: once more, on a new
                     # connection (the first attempt has called on_sent)
             reader, writer = await asyncio.open_connection(self._host, self._port)
-            return await self._exchange(_Conn(reader, writer), head, body, on_sent)
+            return await self._exchange(_Conn(reader, writer), payload, on_sent)
 
-    async def _exchange(self, conn: _Conn, head: bytes, body: bytes,
-                        on_sent: Callable[[], object] | None) -> tuple[int, bytes]:
+    async def _exchange(self, conn: _Conn, payload: bytes,
+                        on_sent: Callable[[], object] | None) -> Response:
         done = False
         try:
-            conn.writer.write(head + body)
+            conn.writer.write(payload)
             if on_sent is not None:
                 on_sent()
             await conn.writer.drain()
-            status, keep_alive, payload = await self._read_response(conn.reader)
+            answer, keep_alive = await self._read_response(conn.reader)
             done = keep_alive
-            return status, payload
+            return answer
         finally:
             if done and len(self._idle) < self._max:
                 self._idle.append(conn)
@@ -102,7 +124,7 @@ class Http11Pool:
                 conn.close()
 
     @staticmethod
-    async def _read_response(reader: asyncio.StreamReader) -> tuple[int, bool, bytes]:
+    async def _read_response(reader: asyncio.StreamReader) -> tuple[Response, bool]:
         try:
             raw = await reader.readuntil(b"\r\n\r\n")
         except asyncio.LimitOverrunError as exc:
@@ -139,15 +161,15 @@ class Http11Pool:
                 chunks.append(await reader.readexactly(n))
                 if await reader.readexactly(2) != b"\r\n":
                     raise HttpProtocolError("chunk not followed by CRLF")
-            return status, keep_alive, b"".join(chunks)
+            return Response(status, headers, b"".join(chunks)), keep_alive
         length = headers.get("content-length")
         if length is None or not length.isdigit():
             if status in (204, 304):
-                return status, keep_alive, b""
+                return Response(status, headers, b""), keep_alive
             raise HttpProtocolError("response without content-length")
         if int(length) > MAX_BODY_BYTES:
             raise HttpProtocolError("response body too large")
-        return status, keep_alive, await reader.readexactly(int(length))
+        return Response(status, headers, await reader.readexactly(int(length))), keep_alive
 
     async def aclose(self) -> None:
         while self._idle:

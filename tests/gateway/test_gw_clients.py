@@ -1,41 +1,121 @@
-"""The MLLM client's map from HTTP answers to upstream errors: a busy MLLM (503 with
-Retry-After, its queue full) is told apart from an absent one (503 without)."""
+"""The MLLM client's map from HTTP answers to upstream errors, on either client: a busy MLLM
+(503 with Retry-After, its queue full) is told apart from an absent one (503 without)."""
 
 from __future__ import annotations
 
 import asyncio
+import socket
 
 import httpx
 import pytest
 from gw_helpers import FRAME
 
-from gateway.clients import HttpMllmClient, UpstreamBusy, UpstreamUnavailable
+from gateway.clients import (
+    HttpMllmClient,
+    UpstreamBusy,
+    UpstreamFailed,
+    UpstreamTimeout,
+    UpstreamUnavailable,
+)
 from proto import InferRequest
 
 
-def _infer(status: int, headers: dict[str, str]) -> Exception:
-    transport = httpx.MockTransport(
-        lambda request: httpx.Response(status, headers=headers, json={"detail": "x"}))
-    client = HttpMllmClient("http://mllm.test", transport=transport)
+async def _scripted(answer: bytes) -> asyncio.Server:
+    """A server answering every request on 127.0.0.1 with `answer`."""
+    async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        try:
+            while True:
+                head = await reader.readuntil(b"\r\n\r\n")
+                length = head.lower().partition(b"content-length: ")[2].split(b"\r\n")[0]
+                await reader.readexactly(int(length or 0))
+                writer.write(answer)
+                await writer.drain()
+        except (asyncio.IncompleteReadError, ConnectionError):
+            pass
+        writer.close()
+
+    return await asyncio.start_server(handle, "127.0.0.1", 0)
+
+
+def _infer(status: int, headers: dict[str, str], client: str) -> Exception:
     request = InferRequest(stream_id="s", frames=[FRAME], aeb_prompt="")
 
     async def go() -> Exception:
+        server = None
+        if client == "httpx":
+            mllm = HttpMllmClient("http://mllm.test", client="httpx",
+                                  transport=httpx.MockTransport(lambda _: httpx.Response(
+                                      status, headers=headers, json={"detail": "x"})))
+        else:
+            head = "".join(f"{k}: {v}\r\n" for k, v in headers.items())
+            server = await _scripted(f"HTTP/1.1 {status} X\r\n{head}content-type: "
+                                     f"application/json\r\ncontent-length: 14\r\n\r\n"
+                                     f'{{"detail":"x"}}'.encode())
+            mllm = HttpMllmClient(f"http://127.0.0.1:{server.sockets[0].getsockname()[1]}")
         try:
-            await client.infer(request, timeout_s=1.0)
+            await mllm.infer(request, timeout_s=1.0)
         except Exception as exc:  # noqa: BLE001 - the test inspects it
             return exc
         finally:
-            await client.aclose()
+            await mllm.aclose()
+            if server is not None:
+                server.close()
         raise AssertionError("no error raised")
 
     return asyncio.run(go())
 
 
+@pytest.mark.parametrize("client", ["fast", "httpx"])
 @pytest.mark.parametrize("headers, kind", [({"Retry-After": "1"}, UpstreamBusy),
                                            ({}, UpstreamUnavailable)])
-def test_503_busy_or_unavailable(headers: dict[str, str], kind: type) -> None:
-    exc = _infer(503, headers)
+def test_503_busy_or_unavailable(headers: dict[str, str], kind: type, client: str) -> None:
+    exc = _infer(503, headers, client)
     assert type(exc) is kind and "503" in str(exc)
+
+
+@pytest.mark.parametrize("client", ["fast", "httpx"])
+def test_an_answer_that_is_not_an_infer_response_fails(client: str) -> None:
+    exc = _infer(200, {}, client)
+    assert isinstance(exc, UpstreamFailed) and "not an InferResponse" in str(exc)
+
+
+def test_the_fast_client_maps_a_refused_connection_and_a_timeout() -> None:
+    async def go() -> tuple[Exception, Exception]:
+        request = InferRequest(stream_id="s", frames=[FRAME], aeb_prompt="")
+        with socket.socket() as unused:  # a port nobody listens on
+            unused.bind(("127.0.0.1", 0))
+            refused = HttpMllmClient(f"http://127.0.0.1:{unused.getsockname()[1]}")
+            try:
+                await refused.infer(request, timeout_s=1.0)
+            except Exception as exc:  # noqa: BLE001 - the test inspects it
+                first = exc
+            await refused.aclose()
+
+        async def mute(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+            await reader.read()  # never answers
+            writer.close()
+
+        server = await asyncio.start_server(mute, "127.0.0.1", 0)
+        slow = HttpMllmClient(f"http://127.0.0.1:{server.sockets[0].getsockname()[1]}")
+        try:
+            await slow.infer(request, timeout_s=0.05)
+        except Exception as exc:  # noqa: BLE001 - the test inspects it
+            second = exc
+        await slow.aclose()
+        server.close()
+        return first, second
+
+    refused, timed_out = asyncio.run(go())
+    assert isinstance(refused, UpstreamUnavailable)
+    assert isinstance(timed_out, UpstreamTimeout)
+
+
+def test_an_httpx_transport_needs_the_httpx_client() -> None:
+    with pytest.raises(ValueError, match="client='httpx'"):
+        HttpMllmClient("http://mllm.test", transport=httpx.MockTransport(
+            lambda _: httpx.Response(200)))
+    with pytest.raises(ValueError, match="one of"):
+        HttpMllmClient("http://mllm.test", client="aiohttp")
 
 
 def test_the_mllm_service_says_retry_after_when_its_queue_is_full() -> None:

@@ -21,8 +21,8 @@ async def serve(answers: list[bytes], *, close_after: int | None = None
         try:
             while True:
                 head = await reader.readuntil(b"\r\n\r\n")
-                length = int(head.lower().split(b"content-length: ")[1].split(b"\r\n")[0])
-                requests.append(head + await reader.readexactly(length))
+                length = head.lower().partition(b"content-length: ")[2].split(b"\r\n")[0]
+                requests.append(head + await reader.readexactly(int(length or 0)))
                 writer.write(answers[min(len(requests), len(answers)) - 1])
                 await writer.drain()
                 served += 1
@@ -59,6 +59,24 @@ def test_keep_alive_reuses_one_connection() -> None:
         assert len(connections) == 1 and len(requests) == 3
         assert requests[0].startswith(b"POST /v1/assess HTTP/1.1\r\n")
         assert requests[0].endswith(b'\r\n\r\n{"x":1}')
+        await stop(pool, server)
+    asyncio.run(body())
+
+
+def test_a_get_has_no_body_and_the_answer_keeps_its_headers() -> None:
+    async def body() -> None:
+        answer = (b"HTTP/1.1 503 Service Unavailable\r\nRetry-After: 1\r\nX-Twice: a\r\n"
+                  b"x-twice: b\r\ncontent-length: 2\r\n\r\n{}")
+        server, requests, _ = await serve([answer])
+        pool = Http11Pool(url(server), headers={"authorization": "Bearer t"})
+        got = await pool.request(b"GET", "/readyz")
+        assert got.status == 503 and got.body == b"{}"
+        assert got.headers["retry-after"] == "1" and got.headers["x-twice"] == "b"
+        assert requests[0].startswith(b"GET /readyz HTTP/1.1\r\n")
+        assert b"content-length" not in requests[0].lower()
+        assert b"content-type" not in requests[0].lower()
+        assert b"\r\nauthorization: Bearer t\r\n" in requests[0]
+        assert requests[0].endswith(b"\r\n\r\n")
         await stop(pool, server)
     asyncio.run(body())
 
