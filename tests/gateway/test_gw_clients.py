@@ -37,30 +37,34 @@ async def _scripted(answer: bytes) -> asyncio.Server:
     return await asyncio.start_server(handle, "127.0.0.1", 0)
 
 
-def _infer(status: int, headers: dict[str, str], client: str) -> Exception:
+async def _raised(client: HttpMllmClient, timeout_s: float) -> Exception:
+    """What `client.infer` raised (it must raise); the client closed."""
     request = InferRequest(stream_id="s", frames=[FRAME], aeb_prompt="")
+    try:
+        await client.infer(request, timeout_s=timeout_s)
+    except Exception as exc:  # noqa: BLE001 - the test inspects it
+        return exc
+    finally:
+        await client.aclose()
+    raise AssertionError("no error raised")
 
+
+def _infer(status: int, headers: dict[str, str], client: str) -> Exception:
     async def go() -> Exception:
-        server = None
         if client == "httpx":
-            mllm = HttpMllmClient("http://mllm.test", client="httpx",
-                                  transport=httpx.MockTransport(lambda _: httpx.Response(
-                                      status, headers=headers, json={"detail": "x"})))
-        else:
-            head = "".join(f"{k}: {v}\r\n" for k, v in headers.items())
-            server = await _scripted(f"HTTP/1.1 {status} X\r\n{head}content-type: "
-                                     f"application/json\r\ncontent-length: 14\r\n\r\n"
-                                     f'{{"detail":"x"}}'.encode())
-            mllm = HttpMllmClient(f"http://127.0.0.1:{server.sockets[0].getsockname()[1]}")
+            return await _raised(HttpMllmClient(
+                "http://mllm.test", client="httpx", transport=httpx.MockTransport(
+                    lambda _: httpx.Response(status, headers=headers, json={"detail": "x"}))),
+                1.0)
+        head = "".join(f"{k}: {v}\r\n" for k, v in headers.items())
+        server = await _scripted(f"HTTP/1.1 {status} X\r\n{head}content-type: "
+                                 f"application/json\r\ncontent-length: 14\r\n\r\n"
+                                 f'{{"detail":"x"}}'.encode())
         try:
-            await mllm.infer(request, timeout_s=1.0)
-        except Exception as exc:  # noqa: BLE001 - the test inspects it
-            return exc
+            return await _raised(HttpMllmClient(
+                f"http://127.0.0.1:{server.sockets[0].getsockname()[1]}"), 1.0)
         finally:
-            await mllm.aclose()
-            if server is not None:
-                server.close()
-        raise AssertionError("no error raised")
+            server.close()
 
     return asyncio.run(go())
 
@@ -81,29 +85,20 @@ def test_an_answer_that_is_not_an_infer_response_fails(client: str) -> None:
 
 def test_the_fast_client_maps_a_refused_connection_and_a_timeout() -> None:
     async def go() -> tuple[Exception, Exception]:
-        request = InferRequest(stream_id="s", frames=[FRAME], aeb_prompt="")
         with socket.socket() as unused:  # a port nobody listens on
             unused.bind(("127.0.0.1", 0))
-            refused = HttpMllmClient(f"http://127.0.0.1:{unused.getsockname()[1]}")
-            try:
-                await refused.infer(request, timeout_s=1.0)
-            except Exception as exc:  # noqa: BLE001 - the test inspects it
-                first = exc
-            await refused.aclose()
+            refused = await _raised(
+                HttpMllmClient(f"http://127.0.0.1:{unused.getsockname()[1]}"), 1.0)
 
         async def mute(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
             await reader.read()  # never answers
             writer.close()
 
         server = await asyncio.start_server(mute, "127.0.0.1", 0)
-        slow = HttpMllmClient(f"http://127.0.0.1:{server.sockets[0].getsockname()[1]}")
-        try:
-            await slow.infer(request, timeout_s=0.05)
-        except Exception as exc:  # noqa: BLE001 - the test inspects it
-            second = exc
-        await slow.aclose()
+        timed_out = await _raised(
+            HttpMllmClient(f"http://127.0.0.1:{server.sockets[0].getsockname()[1]}"), 0.05)
         server.close()
-        return first, second
+        return refused, timed_out
 
     refused, timed_out = asyncio.run(go())
     assert isinstance(refused, UpstreamUnavailable)
