@@ -62,7 +62,7 @@ class Http11Pool:
         parts = urlsplit(base_url)
         if parts.scheme != "http" or not parts.hostname:
             raise ValueError(f"{base_url!r}: only http://host[:port] URLs are supported here; "
-                             "use rule_client=httpx for https")
+                             "use rule_client or mllm_client = httpx for https")
         self._host = parts.hostname
         self._port = parts.port or 80
         self._prefix = parts.path.rstrip("/")

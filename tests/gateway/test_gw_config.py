@@ -52,6 +52,16 @@ def test_invalid_settings_are_refused() -> None:
         GatewaySettings(hard_brake_floor_s=-1)
 
 
+def test_an_https_upstream_needs_the_httpx_client() -> None:
+    with pytest.raises(ValidationError, match="mllm_client"):
+        GatewaySettings(mllm_urls=("http://a:8102", "https://b:8102"))
+    with pytest.raises(ValidationError, match="rule_client"):
+        GatewaySettings(rule_url="https://rule:8101")
+    both = GatewaySettings(rule_url="https://rule:8101", rule_client="httpx",
+                           mllm_urls=("https://b:8102",), mllm_client="httpx")
+    assert both.mllm_urls == ("https://b:8102",)
+
+
 def test_window_spacing() -> None:
     assert GatewaySettings().window_spacing_s == pytest.approx(0.4)
     assert GatewaySettings(window_frames=1).window_spacing_s == 1.6
