@@ -10,7 +10,9 @@ one MLLM replica each: `--mllm-url http://127.0.0.1:8102 --mllm-url http://127.0
 from __future__ import annotations
 
 import argparse
+import contextlib
 
+from services.common.cpu_latency import CpuLatencyRequest
 from services.common.settings import add_model_arguments
 from services.common.settings import settings_from_args as _settings_from_args
 
@@ -35,9 +37,16 @@ def run(args: argparse.Namespace) -> int:
     from .app import create_app
 
     settings = settings_from_args(args)
-    # no X-Forwarded-* rewriting (nothing here reads the client's address) and no Server
-    # header: less work per request
-    serve(create_app(settings), service="gateway", host=settings.host, port=settings.port,
-          connections=settings.connections, log_level=settings.log_level, access_log=False,
-          proxy_headers=False, server_header=False, timeout_graceful_shutdown=5)
+    with contextlib.ExitStack() as held:
+        if settings.cpu_latency_us is not None:
+            try:
+                held.enter_context(CpuLatencyRequest(settings.cpu_latency_us))
+            except OSError as exc:
+                raise SystemExit(f"dual-aeb serve gateway: --cpu-latency-us: {exc}") from exc
+        # no X-Forwarded-* rewriting (nothing here reads the client's address) and no Server
+        # header: less work per request
+        serve(create_app(settings), service="gateway", host=settings.host, port=settings.port,
+              connections=settings.connections, log_level=settings.log_level,
+              access_log=False, proxy_headers=False, server_header=False,
+              timeout_graceful_shutdown=5)
     return 0

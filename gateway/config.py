@@ -128,6 +128,13 @@ class GatewaySettings(BaseSettings):
         "that one's slice (its prepare workers keep the kernel's); 0: the kernel's slice. "
         "Off by default: in the load test it gained nothing, with or without such a "
         "process (docs/loadtest.md)")
+    cpu_latency_us: int | None = Field(
+        None, ge=0, le=2**31 - 1, description="[us] while the gateway runs, hold a PM QoS "
+        "request on /dev/cpu_dma_latency (services/common/cpu_latency.py) that keeps every CPU "
+        "of the machine out of idle states slower to leave than this; 0: idle CPUs poll, so "
+        "a request never waits for one to wake (an edge box whose MLLM is on its "
+        "accelerator), at the power the idle states save; needs write access to the device "
+        "(the gateway refuses to start without it); unset: none held")
     prepare_workers_nice: int = Field(
         5, ge=0, le=19, description="with prepare_workers: how many steps below the gateway's "
         "CPU priority they run (in its session: services/common/cpu.py), so that the event "
