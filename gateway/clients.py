@@ -216,7 +216,7 @@ class HttpRuleClient:
         if transport == "fast":
             self._transport: RuleTransport = Http11Pool(base_url,
                                                         max_connections=max_connections,
-                                                        headers=_headers(token))
+                                                        headers=_auth(token))
         elif transport == "httpx":
             self._transport = HttpxTransport(base_url, max_connections=max_connections,
                                              headers=_headers(token))
@@ -261,8 +261,10 @@ class HttpMllmClient:
         self._pool: Http11Pool | None = None
         self._client: httpx.AsyncClient | None = None
         if client == "fast":
+            # no resend on a dropped connection: an MLLM that fails on an input is not
+            # given it twice, and the failure reaches its breaker
             self._pool = Http11Pool(self.base_url, max_connections=max_connections,
-                                    headers=_auth(token))
+                                    headers=_auth(token), retry_stale=False)
         else:
             self._client = httpx.AsyncClient(
                 limits=httpx.Limits(max_connections=max_connections,

@@ -329,10 +329,10 @@ class GatewaySettings(BaseSettings):
         if self.margin_ms >= self.budget_ms:
             raise ValueError(f"margin_ms ({self.margin_ms}) must be below budget_ms "
                              f"({self.budget_ms})")
-        if self.rule_client == "fast" and self.rule_url.startswith("https://"):
+        if self.rule_client == "fast" and self.rule_url.lower().startswith("https://"):
             raise ValueError(f"rule_url {self.rule_url!r} is https: rule_client fast speaks "
                              "plain http only; set rule_client httpx")
-        secure = [url for url in self.mllm_urls if url.startswith("https://")]
+        secure = [url for url in self.mllm_urls if url.lower().startswith("https://")]
         if self.mllm_client == "fast" and secure:
             raise ValueError(f"mllm_urls {secure} are https: mllm_client fast speaks plain "
                              "http only; set mllm_client httpx")

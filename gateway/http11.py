@@ -4,11 +4,13 @@ Why not a library here: `bench/rule_transports.py` measures the rule call throug
 httpx (default and tuned), httpcore and aiohttp; the libraries cost the gateway's process
 several times this pool's CPU per call, against a goal of adding at most 1 ms to a direct
 rule call. This client does only what the gateway's calls need: plain `http://`, GET or POST
-with a body of known length, answers framed by Content-Length or chunked, a bounded pool of
-idle connections, and one retry on a fresh connection when a reused one turns out closed by
-the server (what it carries, `/v1/assess`, `/v1/infer` and `/readyz`, is pure, so repeating
-it is safe). A connection whose exchange did not finish cleanly (error, cancellation by a
-timeout) is closed, never reused. It is one `RuleTransport` of
+with a body of known length, answers framed by Content-Length or chunked (or ended by the
+server closing the connection), a bounded pool of idle connections, and one retry on a fresh
+connection when a reused one turns out closed by the server (`retry_stale`: the rule call,
+`/v1/assess`, is pure and cheap, so repeating it is safe; the MLLM client turns it off, so an
+MLLM that dropped a connection mid-inference is not given the input again and its breaker
+sees the failure). A connection whose exchange did not finish cleanly (error, cancellation
+by a timeout) is closed, never reused. It is one `RuleTransport` of
 `gateway.clients.HttpRuleClient` and the transport of `HttpMllmClient`, beside httpx's
 (`rule_client` / `mllm_client = "httpx"`), behind the same timeout and error map
 (`upstream_error`).
@@ -55,10 +57,13 @@ class _Conn:
 
 
 class Http11Pool:
-    """POSTs to one `http://host:port`, at most `max_connections` at once."""
+    """Requests to one `http://host:port`, at most `max_connections` at once. `retry_stale`:
+    a request whose reused connection fails before any answer is sent once more, on a new
+    connection (for pure requests only: the server may have received the first); off, that
+    failure is the caller's."""
 
     def __init__(self, base_url: str, *, max_connections: int = 32,
-                 headers: dict[str, str] | None = None) -> None:
+                 headers: dict[str, str] | None = None, retry_stale: bool = True) -> None:
         parts = urlsplit(base_url)
         if parts.scheme != "http" or not parts.hostname:
             raise ValueError(f"{base_url!r}: only http://host[:port] URLs are supported here; "
@@ -72,6 +77,7 @@ class Http11Pool:
         self._idle: deque[_Conn] = deque()
         self._slots = asyncio.Semaphore(max_connections)
         self._max = max_connections
+        self._retry_stale = retry_stale
 
     async def post(self, path: str, body: bytes, content_type: bytes = b"application/json", *,
                    on_sent: Callable[[], object] | None = None) -> tuple[int, bytes]:
@@ -101,8 +107,10 @@ class Http11Pool:
                 try:
                     return await self._exchange(conn, payload, on_sent)
                 except (ConnectionError, asyncio.IncompleteReadError):
+                    if not self._retry_stale:
+                        raise
                     on_sent = None  # the server closed it while idle: once more, on a new
-                    # connection (the first attempt has called on_sent)
+                    break  # connection (the first attempt has called on_sent)
             reader, writer = await asyncio.open_connection(self._host, self._port)
             return await self._exchange(_Conn(reader, writer), payload, on_sent)
 
@@ -146,13 +154,13 @@ class Http11Pool:
         if "chunked" in headers.get("transfer-encoding", "").lower():
             chunks, size = [], 0
             while True:
-                size_line = await reader.readuntil(b"\r\n")
+                size_line = await _line(reader)
                 digits = size_line.split(b";", 1)[0].strip()
                 if not digits or digits.strip(b"0123456789abcdefABCDEF") or len(digits) > 16:
                     raise HttpProtocolError(f"bad chunk size line {size_line[:40]!r}")
                 n = int(digits, 16)
                 if n == 0:
-                    while (await reader.readuntil(b"\r\n")) != b"\r\n":
+                    while (await _line(reader)) != b"\r\n":
                         pass  # trailers
                     break
                 size += n
@@ -166,7 +174,9 @@ class Http11Pool:
         if length is None or not length.isdigit():
             if status in (204, 304):
                 return Response(status, headers, b""), keep_alive
-            raise HttpProtocolError("response without content-length")
+            if keep_alive:
+                raise HttpProtocolError("response without content-length")
+            return Response(status, headers, await _to_end(reader)), False
         if int(length) > MAX_BODY_BYTES:
             raise HttpProtocolError("response body too large")
         return Response(status, headers, await reader.readexactly(int(length))), keep_alive
@@ -179,3 +189,22 @@ class Http11Pool:
                 await conn.writer.wait_closed()
             except (OSError, ConnectionError):
                 pass
+
+
+async def _line(reader: asyncio.StreamReader) -> bytes:
+    """A CRLF-ended line of a chunked body (size or trailer)."""
+    try:
+        return await reader.readuntil(b"\r\n")
+    except asyncio.LimitOverrunError as exc:
+        raise HttpProtocolError("chunk line too long") from exc
+
+
+async def _to_end(reader: asyncio.StreamReader) -> bytes:
+    """A body the server ends by closing the connection, up to MAX_BODY_BYTES."""
+    chunks, size = [], 0
+    while chunk := await reader.read(64 * 1024):
+        size += len(chunk)
+        if size > MAX_BODY_BYTES:
+            raise HttpProtocolError("response body too large")
+        chunks.append(chunk)
+    return b"".join(chunks)

@@ -17,17 +17,29 @@ from gateway.clients import (
     UpstreamTimeout,
     UpstreamUnavailable,
 )
-from proto import InferRequest
+from proto import Action, Answers, InferRequest, InferResponse, InferTimings
 
 
-async def _scripted(answer: bytes) -> asyncio.Server:
-    """A server answering every request on 127.0.0.1 with `answer`."""
+async def _scripted(answer: bytes, requests: list[bytes] | None = None,
+                    delays: list[float] | None = None) -> asyncio.Server:
+    """A server answering every request on 127.0.0.1 with `answer` (after the next of
+    `delays`, if any), each request recorded in `requests` with the number of its
+    connection."""
+    connections = 0
+
     async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        nonlocal connections
+        connections += 1
+        number = connections
         try:
             while True:
                 head = await reader.readuntil(b"\r\n\r\n")
                 length = head.lower().partition(b"content-length: ")[2].split(b"\r\n")[0]
-                await reader.readexactly(int(length or 0))
+                request = head + await reader.readexactly(int(length or 0))
+                if requests is not None:
+                    requests.append(b"%d " % number + request)
+                if delays:
+                    await asyncio.sleep(delays.pop(0))
                 writer.write(answer)
                 await writer.drain()
         except (asyncio.IncompleteReadError, ConnectionError):
@@ -103,6 +115,39 @@ def test_the_fast_client_maps_a_refused_connection_and_a_timeout() -> None:
     refused, timed_out = asyncio.run(go())
     assert isinstance(refused, UpstreamUnavailable)
     assert isinstance(timed_out, UpstreamTimeout)
+
+
+def test_the_fast_client_posts_the_window_with_its_token_and_drops_a_late_connection(
+) -> None:
+    """The request line, one content-type, the bearer token and the body; a call that timed
+    out leaves its connection closed, so the next call's answer cannot be the late one."""
+    verdict = InferResponse(action=Action.NORMAL, brake_probability=0.1,
+                            answers=Answers(decision="Normal."), model="m", batch_size=1,
+                            timings_ms=InferTimings(queue=0.0, compute=1.0))
+    body = verdict.model_dump_json().encode()
+
+    async def go() -> None:
+        requests: list[bytes] = []
+        server = await _scripted(b"HTTP/1.1 200 OK\r\ncontent-type: application/json\r\n"
+                                 b"content-length: %d\r\n\r\n%s" % (len(body), body),
+                                 requests, delays=[0.3, 0.0])
+        mllm = HttpMllmClient(f"http://127.0.0.1:{server.sockets[0].getsockname()[1]}",
+                              token="t0ken")
+        request = InferRequest(stream_id="s", frames=[FRAME], aeb_prompt="p")
+        with pytest.raises(UpstreamTimeout):
+            await mllm.infer(request, timeout_s=0.05)
+        assert await mllm.infer(request, timeout_s=2.0) == verdict
+        await mllm.aclose()
+        server.close()
+        assert [r.split(b" ", 1)[0] for r in requests] == [b"1", b"2"]  # a new connection
+        head, _, sent = requests[-1].split(b" ", 1)[1].partition(b"\r\n\r\n")
+        lines = head.lower().split(b"\r\n")
+        assert lines[0] == b"post /v1/infer http/1.1"
+        assert lines.count(b"content-type: application/json") == 1
+        assert b"authorization: bearer t0ken" in lines
+        assert InferRequest.model_validate_json(sent) == request
+
+    asyncio.run(go())
 
 
 def test_an_httpx_transport_needs_the_httpx_client() -> None:

@@ -130,7 +130,8 @@ def test_chunked_and_connection_close() -> None:
 
 @pytest.mark.parametrize("chunk", [b"zz\r\nbusy\r\n0\r\n\r\n", b"-4\r\nbusy\r\n0\r\n\r\n",
                                    b"\r\nbusy\r\n0\r\n\r\n", b"4\r\nbusyXX0\r\n\r\n",
-                                   b"ffffffffffffffffff\r\nbusy\r\n0\r\n\r\n"])
+                                   b"ffffffffffffffffff\r\nbusy\r\n0\r\n\r\n",
+                                   b"4" * 70_000 + b"\r\nbusy\r\n0\r\n\r\n"])
 def test_a_malformed_chunk_is_a_protocol_error(chunk: bytes) -> None:
     """(it maps to the in-process fallback, never to an exception out of the gateway)"""
     head = b"HTTP/1.1 200 OK\r\ntransfer-encoding: chunked\r\n\r\n"
@@ -152,6 +153,57 @@ def test_a_connection_the_server_closed_while_idle_is_replaced() -> None:
         await asyncio.sleep(0.05)  # the server has closed that connection by now
         assert (await pool.post("/p", b"{}"))[0] == 200
         assert len(connections) == 2 and len(requests) == 2
+        await stop(pool, server)
+    asyncio.run(body())
+
+
+def test_a_body_ended_by_the_close_is_read_to_the_end() -> None:
+    async def body() -> None:
+        server, _, connections = await serve([b"HTTP/1.1 200 OK\r\nconnection: close\r\n\r\n"
+                                              b'{"a":1}'], close_after=1)
+        pool = Http11Pool(url(server))
+        assert await pool.post("/p", b"{}") == (200, b'{"a":1}')
+        assert await pool.post("/p", b"{}") == (200, b'{"a":1}')
+        assert len(connections) == 2  # not kept
+        await stop(pool, server)
+    asyncio.run(body())
+
+
+async def dropping() -> tuple[asyncio.Server, list[bytes]]:
+    """A server that answers a connection's first request and drops the connection after
+    reading the next one (as a server that crashed on it would)."""
+    requests: list[bytes] = []
+
+    async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        try:
+            head = await reader.readuntil(b"\r\n\r\n")
+            requests.append(head)
+            await reader.readexactly(2)
+            writer.write(OK)
+            await writer.drain()
+            requests.append(await reader.readuntil(b"\r\n\r\n"))
+        except (asyncio.IncompleteReadError, ConnectionError):
+            pass
+        writer.close()
+
+    return await asyncio.start_server(handle, "127.0.0.1", 0), requests
+
+
+@pytest.mark.parametrize("retry_stale, sent", [(True, 3), (False, 2)])
+def test_a_request_the_reused_connection_lost_is_resent_once_or_never(
+        retry_stale: bool, sent: int) -> None:
+    """With `retry_stale` the lost request goes once more on a new connection (answered
+    there); without, the failure is the caller's and the server saw the request once."""
+    async def body() -> None:
+        server, requests = await dropping()
+        pool = Http11Pool(url(server), retry_stale=retry_stale)
+        assert (await pool.post("/p", b"{}"))[0] == 200
+        if retry_stale:
+            assert (await pool.post("/p", b"{}"))[0] == 200
+        else:
+            with pytest.raises((ConnectionError, asyncio.IncompleteReadError)):
+                await pool.post("/p", b"{}")
+        assert len(requests) == sent
         await stop(pool, server)
     asyncio.run(body())
 
