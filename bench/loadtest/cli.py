@@ -298,6 +298,7 @@ def _run_count(n: int, args: argparse.Namespace, urls: dict, pids: dict, scenery
 
     async def main() -> tuple[dict, dict, list]:
         watcher = Watcher(targets, args.scrape_s)
+        await watcher.warm_up()  # (its first scrape would stall the sends at the warm-up's end)
         start = clock() + 0.05
         sending = asyncio.create_task(drive(
             urls["gateway"], load, scenery, stats, warmup=warmup, start=start,

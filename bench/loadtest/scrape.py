@@ -139,8 +139,9 @@ class Watcher:
     """Scrapes the targets' `/metrics` and samples their processes while a run goes on.
 
     The texts are kept as they come and parsed after the run, and the HTTP client is made
-    before it (httpx builds an SSL context when a client is made: tens of ms), so watching
-    costs the client's event loop little while requests are being sent."""
+    and used once (`warm_up`) before it (httpx builds an SSL context when a client is made
+    and sets itself up on its first request: tens of ms each), so watching costs the
+    client's event loop little while requests are being sent."""
 
     def __init__(self, targets: list[Target], interval_s: float = 1.0) -> None:
         import httpx
@@ -189,6 +190,12 @@ class Watcher:
                 rss = int(float(line.split()[1]))
         if cpu is not None and rss is not None:
             self._proc[name].append((now, cpu, rss))
+
+    async def warm_up(self) -> None:
+        """Scrape every target once, keeping nothing, before the load starts: the HTTP
+        client's first use (~30 ms of httpx's set-up, in the loop that sends the requests)
+        then does not stall every stream's sends when the measured requests begin."""
+        await asyncio.gather(*(self._scrape(t) for t in self.targets))
 
     async def start(self) -> None:
         await self._round()

@@ -431,3 +431,40 @@ def test_the_processes_table_gives_each_ones_cpu_a_request() -> None:
     md = render_markdown(report)
     assert "| 6 | gateway | 0.5 | 1 | 2 | 80 | proc |" in md
     assert "| 3 | gateway | 0.5 | 1 | n/a | 80 | proc |" in md  # no count of requests
+
+
+def test_the_watchers_warm_up_scrapes_once_and_keeps_nothing() -> None:
+    """`warm_up` (before the load starts) uses every target's /metrics once; the counters
+    still run from `start` to `stop`."""
+    import asyncio
+    import contextlib
+
+    from bench.loadtest.scrape import Target, Watcher
+
+    async def go() -> tuple[int, dict]:
+        hits = 0
+
+        async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+            nonlocal hits
+            with contextlib.suppress(asyncio.IncompleteReadError, ConnectionError):
+                while await reader.readuntil(b"\r\n\r\n"):
+                    hits += 1
+                    text = f"# TYPE x_total counter\nx_total {10 * hits}\n".encode()
+                    writer.write(b"HTTP/1.1 200 OK\r\ncontent-type: text/plain\r\n"
+                                 b"content-length: %d\r\n\r\n%s" % (len(text), text))
+                    await writer.drain()
+            writer.close()
+
+        server = await asyncio.start_server(handle, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        watcher = Watcher([Target("svc", f"http://127.0.0.1:{port}")], interval_s=60)
+        await watcher.warm_up()
+        warmed = hits
+        await watcher.start()
+        out = await watcher.stop()
+        server.close()
+        return warmed, out["svc"]
+
+    warmed, svc = asyncio.run(go())
+    assert warmed == 1
+    assert svc["scraped"] and svc["counters"] == {"x_total": 10.0}  # 30 - 20: start to stop
