@@ -276,7 +276,7 @@ def _run_count(n: int, args: argparse.Namespace, urls: dict, pids: dict, scenery
     import asyncio
 
     from .client import Load, clock, drive
-    from .hoststat import host_summary
+    from .hoststat import calibrate, host_summary
     from .report import mllm_replicas
     from .scenes import CYCLE_S
     from .schedule import make_streams, send_times
@@ -311,6 +311,7 @@ def _run_count(n: int, args: argparse.Namespace, urls: dict, pids: dict, scenery
             services = await watcher.stop()
         return client, services, watcher.host
 
+    speed_ms = calibrate()  # before the load: the machine's speed, idle stack and all
     try:
         client, services, host = _event_loop(main)
     finally:
@@ -325,7 +326,7 @@ def _run_count(n: int, args: argparse.Namespace, urls: dict, pids: dict, scenery
             "kinds": stats.summary(), "warmup": warmup.summary()["all"],
             "by_stream": _by_stream(streams, load.times, stats.by_stream, args),
             "services": services, "mllm_replicas": mllm_replicas(services, replicas),
-            "host": host_summary(host, stats.late_at)}
+            "host": host_summary(host, stats.late_at), "cpu_calibration_ms": speed_ms}
 
 
 def _by_stream(streams: list, times: list, latencies_s: dict[str, list[float]],

@@ -7,7 +7,11 @@ must tell such a spell from its own overload. Every `Watcher` round reads the `c
 interval, and places each late answer (by its intended send time) in its interval, so that
 a report says whether the late answers fell where the machine was being stolen from.
 
-Pure but for `read`. An embedded box (no hypervisor) shows a steal share of 0.
+Pure but for `read` and `calibrate`. An embedded box (no hypervisor) shows a steal share of
+0. A shared VM's speed also drifts without any steal (the same requests cost the gateway up
+to a third more CPU hour to hour here, a neighbour's load on the same cores), so each count
+begins with `calibrate`: the time of a fixed pure-Python loop, comparable between runs on
+one machine.
 """
 
 from __future__ import annotations
@@ -15,11 +19,14 @@ from __future__ import annotations
 import bisect
 import itertools
 import os
+import statistics
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import NamedTuple
 
-__all__ = ["HostSample", "host_summary", "parse_cpu_line", "read"]
+__all__ = ["CALIBRATION_LOOP", "HostSample", "calibrate", "host_summary", "parse_cpu_line",
+           "read"]
 
 PROC_STAT = Path("/proc/stat")
 # the `cpu` line's columns (proc(5)); guest time is already inside user and nice
@@ -76,6 +83,20 @@ def _steal_share(intervals: list[_Interval]) -> float | None:
     if not intervals:
         return None
     return round(_share(sum(i.steal for i in intervals), sum(i.total for i in intervals)), 4)
+
+
+CALIBRATION_LOOP = 1_000_000  # the integers `calibrate` sums
+
+
+def calibrate(rounds: int = 7) -> float:
+    """[ms] the median over `rounds` of `sum(range(CALIBRATION_LOOP))` in this process: the
+    machine's speed now (lower is faster), for telling a slow spell from slow code."""
+    times = []
+    for _ in range(rounds):
+        start = time.perf_counter()
+        sum(range(CALIBRATION_LOOP))
+        times.append((time.perf_counter() - start) * 1e3)
+    return round(statistics.median(times), 2)
 
 
 def host_summary(samples: Sequence[HostSample], late_at: Sequence[float],

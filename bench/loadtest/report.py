@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 
+from .hoststat import CALIBRATION_LOOP
 from .stats import LATE_SLACK_MS
 
 __all__ = ["mllm_replicas", "render_json", "render_markdown"]
@@ -267,17 +268,21 @@ def _host_table(report: dict) -> list[str]:
     runs = [run for run in report["runs"] if run.get("host")]
     if not runs:
         return []
+    loop = f"{CALIBRATION_LOOP:_}"
     where = "the gateway's" if report["target"].get("gateway_local", True) else \
         "the load test's, not the gateway's"
     lines = ["", f"## The machine's CPU ({where}: /proc/stat, between scrapes)", "",
              "Steal: the share of vCPU time the hypervisor took while this machine had work "
-             "(none on bare metal). Late answers are placed by their intended send time.", "",
-             "| streams | busy cores | steal % | steal % max (interval) | late | late in "
-             "intervals with steal | intervals with late answers | steal % there | steal % "
-             "elsewhere |", "|---|---|---|---|---|---|---|---|---|"]
+             "(none on bare metal). Late answers are placed by their intended send time. "
+             f"Calibration: the load test's time for `sum(range({loop}))` just before the "
+             "count's load (the machine's speed then: lower is faster; compare runs by it).",
+             "", "| streams | calibration [ms] | busy cores | steal % | steal % max (interval) "
+             "| late | late in intervals with steal | intervals with late answers | steal % "
+             "there | steal % elsewhere |", "|---|---|---|---|---|---|---|---|---|---|"]
     for run in runs:
         h = run["host"]
-        lines.append(f"| {run['streams']} | {_num(h['busy_cores'])} | {_pct(h['steal_share'])} | "
+        lines.append(f"| {run['streams']} | {_num(run.get('cpu_calibration_ms'))} | "
+                     f"{_num(h['busy_cores'])} | {_pct(h['steal_share'])} | "
                      f"{_pct(h['steal_share_max'])} | {h['late']} | "
                      f"{h['late_in_stolen_intervals']} | {h['late_intervals']} of "
                      f"{h['intervals']} | {_pct(h['steal_share_late_intervals'])} | "

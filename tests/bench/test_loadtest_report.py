@@ -420,9 +420,20 @@ def test_the_report_has_the_machines_cpu_where_it_was_read() -> None:
     report["target"]["gateway_local"] = True
     md = render_markdown(report)
     assert "The machine's CPU (the gateway's" in md
-    assert "| 6 | 0.9 | 15.0 | 30.0 | 2 | 2 | 1 of 2 | 30.0 | 0.0 |" in md
+    assert "| 6 | n/a | 0.9 | 15.0 | 30.0 | 2 | 2 | 1 of 2 | 30.0 | 0.0 |" in md  # (older report)
+    report["runs"][1]["cpu_calibration_ms"] = 21.37
+    assert "| 6 | 21.37 | 0.9 | 15.0 |" in render_markdown(report)
     report["target"]["gateway_local"] = False
     assert "the load test's, not the gateway's" in render_markdown(report)
+
+
+def test_calibration_times_the_fixed_loop(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The median of the rounds, in ms, of the same loop each time."""
+    ticks = iter([0.0, 0.010, 1.0, 1.030, 2.0, 2.020])  # 10, 30 and 20 ms
+    monkeypatch.setattr(hoststat.time, "perf_counter", lambda: next(ticks))
+    assert hoststat.calibrate(rounds=3) == 20.0
+    monkeypatch.undo()
+    assert 0 < hoststat.calibrate(rounds=1) < 10_000
 
 
 def test_the_processes_table_gives_each_ones_cpu_a_request() -> None:
