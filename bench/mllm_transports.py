@@ -23,6 +23,7 @@ import statistics
 import time
 from pathlib import Path
 
+from bench.gateway_latency import pct
 from bench.live import free_port, live
 from bench.rule_transports import machine
 from gateway.clients import MLLM_CLIENTS, HttpMllmClient
@@ -78,10 +79,6 @@ async def measure(base: str, request: InferRequest, calls: int, rounds: int, bat
     finally:
         for client in clients.values():
             await client.aclose()
-
-    def pct(values: list[float], q: float) -> float:
-        ordered = sorted(values)
-        return ordered[min(len(ordered) - 1, int(q * len(ordered)))]
 
     return {name: {"p50_ms": statistics.median(wall[name]), "p99_ms": pct(wall[name], 0.99),
                    "cpu_ms_per_call": statistics.median(cpu[name]),

@@ -36,6 +36,7 @@ from pathlib import Path
 
 import httpx
 
+from bench.gateway_latency import pct
 from bench.live import serve
 from bench.scenes import road_scene
 from gateway.http11 import Http11Pool
@@ -100,11 +101,6 @@ async def _clients(base: str) -> tuple[dict[str, Post], list[Callable[[], Awaita
     return clients, closers
 
 
-def _pct(values: list[float], q: float) -> float:
-    ordered = sorted(values)
-    return ordered[min(len(ordered) - 1, int(q * len(ordered)))]
-
-
 async def measure(base: str, body: bytes, calls: int, rounds: int, seed: int) -> dict:
     clients, closers = await _clients(base)
     rng = random.Random(seed)
@@ -138,8 +134,8 @@ async def measure(base: str, body: bytes, calls: int, rounds: int, seed: int) ->
     finally:
         for close in closers:
             await close()
-    return {name: {"p50_ms": statistics.median(wall[name]), "p90_ms": _pct(wall[name], 0.9),
-                   "p99_ms": _pct(wall[name], 0.99),
+    return {name: {"p50_ms": statistics.median(wall[name]), "p90_ms": pct(wall[name], 0.9),
+                   "p99_ms": pct(wall[name], 0.99),
                    "cpu_ms_per_call": statistics.median(cpu[name]),
                    "p50_minus_http11_ms": statistics.median(added[name]),
                    "p50_minus_http11_range_ms": [min(added[name]), max(added[name])]}
