@@ -4,7 +4,7 @@
     estimate.answered(0.012)                 # a call that answered after 12 ms
     estimate.unanswered(4.25)                # a call that ended unanswered after 4.25 s
     left = expected_in(estimate.typical(), age_s=0.0, oldest_out_s=0.03)
-    wait = left < time_to_deadline
+    wait = worth_waiting(estimate, age_s=0.0, oldest_out_s=0.03, left_s=time_to_deadline)
 
 Why: a request waits for an MLLM call only when the call can plausibly answer within the
 request's budget; otherwise waiting costs the rule's decision its time and gains nothing.
@@ -16,13 +16,20 @@ the MLLM's queueing and batching are in them):
   deadline, entered with the time they ran (at least that long). None before any call ended.
   Rounding down, one slow outlier among the first few calls (a cold connection, the model's
   first run) stops counting once a second call is in.
+- `spread`: how far apart the window's latencies lie, from the (1 - `quantile`) quantile to
+  the `quantile`, each taken at the same rank from its end (0 while those ranks meet: the
+  first few calls).
 - A call still out for `b` seconds has not answered in `b`: the MLLM takes at least that now.
 
 `expected_in` turns these into the time from now until a call of a given age answers: on
 schedule (younger than typical), the rest of the typical latency; overdue, or nothing
 measured yet, as long again as it has run (so a new call with nothing known is waited for,
 and a call that outlived one request's wait is not waited for by the next); never sooner
-than the oldest call still out says.
+than the oldest call still out says. `worth_waiting` waits when that is within the time left
+and the spread is too: an MLLM that batches answers a call when the batch it fell into ends,
+so its latencies spread over a batch's compute (hundreds of milliseconds on a CPU), and a call
+near the typical latency is then as likely to land a batch later as within the budget; with
+latencies that close together (a steady device, a fast MLLM) the expectation holds.
 """
 
 from __future__ import annotations
@@ -30,11 +37,11 @@ from __future__ import annotations
 import math
 from collections import deque
 
-__all__ = ["LatencyEstimate", "expected_in"]
+__all__ = ["LatencyEstimate", "expected_in", "worth_waiting"]
 
 
 class LatencyEstimate:
-    """The recent latencies of the MLLM's calls and their high quantile."""
+    """The recent latencies of the MLLM's calls: their high quantile and their spread."""
 
     def __init__(self, *, window: int = 16, quantile: float = 0.9) -> None:
         if window < 1 or not 0 < quantile <= 1:
@@ -42,6 +49,7 @@ class LatencyEstimate:
         self._samples: deque[float] = deque(maxlen=window)
         self._quantile = quantile
         self._typical: float | None = None
+        self._spread = 0.0
 
     def __len__(self) -> int:
         return len(self._samples)
@@ -58,12 +66,20 @@ class LatencyEstimate:
     def _add(self, seconds: float) -> None:
         self._samples.append(max(0.0, seconds))
         ordered = sorted(self._samples)
-        self._typical = ordered[max(0, math.floor(self._quantile * len(ordered)) - 1)]
+        high = max(0, math.floor(self._quantile * len(ordered)) - 1)
+        low = min(len(ordered) - 1 - high, high)  # the same rank from the other end
+        self._typical = ordered[high]
+        self._spread = ordered[high] - ordered[low]
 
     def typical(self) -> float | None:
         """[s] the `quantile` of the window's latencies (rounded down to a sample); None
         before any call ended."""
         return self._typical
+
+    def spread(self) -> float:
+        """[s] the `quantile` of the window's latencies less the (1 - `quantile`) quantile,
+        taken at the same rank from the other end; 0 while the two ranks meet."""
+        return self._spread
 
 
 def expected_in(typical_s: float | None, *, age_s: float, oldest_out_s: float = 0.0) -> float:
@@ -75,3 +91,12 @@ def expected_in(typical_s: float | None, *, age_s: float, oldest_out_s: float = 
     else:
         left = age_s  # overdue, or nothing measured: as long again as it has run
     return max(left, oldest_out_s - age_s, 0.0)
+
+
+def worth_waiting(estimate: LatencyEstimate, *, age_s: float, oldest_out_s: float,
+                  left_s: float) -> bool:
+    """Whether a request with `left_s` [s] to its deadline should wait for a call that has
+    run `age_s`: when the call is expected within that time (`expected_in`) and the
+    estimate's latencies spread no wider than it, so that the expectation can be trusted."""
+    return (expected_in(estimate.typical(), age_s=age_s, oldest_out_s=oldest_out_s) < left_s
+            and estimate.spread() <= left_s)

@@ -71,7 +71,7 @@ from .breaker import CircuitBreaker
 from .clients import LocalRuleClient, MllmClient, RuleClient, UpstreamError
 from .config import GatewaySettings
 from .decision_log import DecisionLog
-from .latency import LatencyEstimate, expected_in
+from .latency import LatencyEstimate, worth_waiting
 from .loop_share import LoopShare
 from .metrics import GatewayMetrics
 from .prepare import Prepared, RequestHead, budget_hint, input_digest, prepare
@@ -559,17 +559,17 @@ class DecideService:
             newest = max(held, key=lambda v: v.window_end)
             path.judging, path.judging_replica = _cached(newest, timestamp), newest.replica
 
-    def expected_in(self, task: asyncio.Task[MllmOutcome]) -> float:
-        """[s] from now until the running call `task` is expected to answer
-        (`gateway.latency.expected_in`, on the measurements of the call's replica)."""
+    def worth_waiting(self, task: asyncio.Task[MllmOutcome], left_s: float) -> bool:
+        """Whether a request with `left_s` [s] left should wait for the running call `task`
+        (`gateway.latency.worth_waiting`, on the measurements of the call's replica)."""
         replica = self._calls.get(task)
         if replica is None:  # ended: its answer is in
-            return 0.0
+            return left_s > 0
         now = self._clock()
         oldest = min((sent for t, sent in replica.out.items()
                       if not cast(asyncio.Task, t).done()), default=now)
-        return expected_in(replica.latency.typical(), age_s=now - replica.out.get(task, now),
-                           oldest_out_s=now - oldest)
+        return worth_waiting(replica.latency, age_s=now - replica.out.get(task, now),
+                             oldest_out_s=now - oldest, left_s=left_s)
 
     async def _await_call(self, task: asyncio.Task[MllmOutcome], deadline: float,
                           path: _MllmPath) -> None:
@@ -577,7 +577,7 @@ class DecideService:
         all: `mllm_pending`); `path.wait` says what came of it."""
         if not task.done():
             t = self._clock()
-            if self.expected_in(task) >= deadline - t:  # also when no time is left
+            if not self.worth_waiting(task, deadline - t):  # also when no time is left
                 path.wait, path.fallback = "skipped", FallbackReason.MLLM_PENDING
                 return
             await asyncio.wait((task,), timeout=deadline - t)

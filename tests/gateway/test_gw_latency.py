@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from gateway.latency import LatencyEstimate, expected_in
+from gateway.latency import LatencyEstimate, expected_in, worth_waiting
 
 
 def test_nothing_measured_before_a_call_ends() -> None:
@@ -87,3 +87,45 @@ def test_a_call_still_out_bounds_a_new_one() -> None:
     assert expected_in(0.01, age_s=0.0, oldest_out_s=0.005) == pytest.approx(0.01)
     # this call is the oldest: the bound says nothing new about it
     assert expected_in(1.21, age_s=0.5, oldest_out_s=0.5) == pytest.approx(0.71)
+
+
+def _window(*latencies_s: float) -> LatencyEstimate:
+    estimate = LatencyEstimate(window=16, quantile=0.9)
+    for s in latencies_s:
+        estimate.answered(s)
+    return estimate
+
+
+def test_the_spread_runs_from_the_low_quantile_to_the_high_one() -> None:
+    assert LatencyEstimate().spread() == 0.0
+    assert _window(0.5, 1.5, 1.0).spread() == 0.0  # the ranks meet: too few to tell
+    spread = _window(*(1.0 + 0.05 * k for k in range(16)))  # 1.0 ... 1.75 s
+    assert spread.typical() == pytest.approx(1.65)  # the 14th of 16
+    assert spread.spread() == pytest.approx(1.65 - 1.10)  # down to the 3rd
+    steady = _window(*(1.21 + 0.002 * (k % 10) for k in range(16)))
+    assert steady.spread() < 0.02
+
+
+def test_a_call_of_a_steady_mllm_is_waited_for_just_before_it_lands() -> None:
+    """Every call 1.21-1.23 s (a device at a fixed latency): a request 1.2 s into a call,
+    45 ms left, waits for it; 1.0 s into it, not (210 ms to go)."""
+    steady = _window(*(1.21 + 0.002 * (k % 10) for k in range(16)))
+    assert worth_waiting(steady, age_s=1.2, oldest_out_s=1.2, left_s=0.045)
+    assert not worth_waiting(steady, age_s=1.0, oldest_out_s=1.0, left_s=0.045)
+
+
+def test_a_call_near_the_typical_latency_of_a_batching_mllm_is_not_waited_for() -> None:
+    """Latencies spread over 0.75 s (calls landing in one batch or the next): the typical
+    latency says 30 ms to go, but the spread is far wider than the 45 ms left, so the
+    expectation is not to be trusted; with 1 s left it would be."""
+    spread = _window(*(1.0 + 0.05 * k for k in range(16)))
+    assert expected_in(spread.typical(), age_s=1.62) == pytest.approx(0.03)
+    assert not worth_waiting(spread, age_s=1.62, oldest_out_s=1.62, left_s=0.045)
+    assert worth_waiting(spread, age_s=1.62, oldest_out_s=1.62, left_s=1.0)
+
+
+def test_a_fast_mllm_is_waited_for_and_nothing_measured_is_too_at_first() -> None:
+    assert worth_waiting(_window(*[0.01] * 8), age_s=0.0, oldest_out_s=0.0, left_s=0.045)
+    assert worth_waiting(LatencyEstimate(), age_s=0.0, oldest_out_s=0.0, left_s=0.045)
+    assert not worth_waiting(LatencyEstimate(), age_s=0.05, oldest_out_s=0.05, left_s=0.045)
+    assert not worth_waiting(_window(*[0.01] * 8), age_s=0.0, oldest_out_s=0.0, left_s=0.0)

@@ -212,3 +212,56 @@ def test_an_erroring_or_dead_mllm_opens_the_breaker(gateways: list[Gateway], fai
     assert len(mllm.requests) == 3 and gw.service.replicas[0].breaker.state == 2
     assert math.isnan(gw.sample("dual_aeb_gateway_mllm_latency_estimate_seconds",
                                 upstream="mllm-0"))
+
+
+class SpreadMllm(FakeMllm):
+    """Answers its calls after the given delays, one per call in order."""
+
+    def __init__(self, delays_s: list[float], **kw: Any) -> None:
+        super().__init__(**kw)
+        self._delays = list(delays_s)
+
+    async def infer(self, request: Any, *, timeout_s: float) -> Any:
+        self.delay_s = self._delays.pop(0)
+        return await super().infer(request, timeout_s=timeout_s)
+
+
+def _measured(delays_s: list[float], last_s: float) -> Gateway:
+    """A gateway whose window holds one call of each of `delays_s` (one stream each, all
+    sent at 0), and whose next call will take `last_s`."""
+    gw = Gateway(SpreadMllm([*delays_s, last_s], action="emergency_braking", p=0.9),
+                 mllm_max_inflight=len(delays_s) + 1)
+    for i in range(len(delays_s)):
+        gw.decide(f"warm-{i}", 0.0, ahead_m=15.0)
+    return gw
+
+
+def test_a_call_of_a_steady_mllm_is_joined_just_before_it_lands(
+        gateways: list[Gateway]) -> None:
+    """Every call 1.21-1.23 s: the stream's request 1.2 s into its call waits the last 10 ms
+    and the verdict decides."""
+    gw = _measured([JETSON_TRT_S + 0.002 * (k % 10) for k in range(16)], JETSON_TRT_S)
+    gateways.append(gw)
+    sent = gw.decide("car", 2.0, ahead_m=15.0)
+    assert sent.timings_ms.mllm is None and sent.fallback_reason == FallbackReason.MLLM_PENDING
+    joined = gw.decide("car", 3.2, ahead_m=15.0)
+    assert joined.source == Source.MLLM and joined.fallback_reason is None
+    assert joined.timings_ms.mllm == pytest.approx(10.0)
+
+
+def test_a_call_near_the_typical_latency_of_a_batching_mllm_is_not_waited_for(
+        gateways: list[Gateway]) -> None:
+    """Answers spread over 1.0-1.75 s (each call landing when the batch it fell into ends):
+    1.62 s into a call that will take 2 s, the typical latency (1.65 s) says 30 ms to go, but
+    the spread (0.55 s) says that cannot be trusted within the request's 45 ms: it answers at
+    once (mllm_pending) rather than waiting out its budget for nothing."""
+    gw = _measured([1.0 + 0.05 * k for k in range(16)], 2.0)
+    gateways.append(gw)
+    gw.decide("car", 2.0, ahead_m=15.0)
+    assert gw.sample("dual_aeb_gateway_mllm_latency_estimate_seconds",
+                     upstream="mllm-0") == pytest.approx(1.65)
+    late = gw.sample("dual_aeb_gateway_mllm_waits_total", outcome="late")  # the first call's
+    joined = gw.decide("car", 3.62, ahead_m=15.0)
+    assert joined.timings_ms.mllm is None and joined.timings_ms.total == 0.0
+    assert (joined.source, joined.fallback_reason) == (Source.RULE, FallbackReason.MLLM_PENDING)
+    assert gw.sample("dual_aeb_gateway_mllm_waits_total", outcome="late") == late == 1
