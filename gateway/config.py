@@ -186,8 +186,9 @@ class GatewaySettings(BaseSettings):
                                      "intervals of a handful of streams")
     mllm_latency_quantile: float = Field(0.9, gt=0, le=1,
                                          description="the latency estimate is this quantile of "
-                                         "that window, its spread the distance down to the "
-                                         "1 - quantile: a request waits for a call only when "
+                                         "that window, its spread the distance to the latency "
+                                         "at the same rank from the other end: a request "
+                                         "waits for a call only when "
                                          "it can plausibly answer within its budget and the "
                                          "spread is within it too")
     window_frames: int = Field(5, ge=1, le=32,

@@ -3,7 +3,7 @@
     estimate = LatencyEstimate(window=16, quantile=0.9)
     estimate.answered(0.012)                 # a call that answered after 12 ms
     estimate.unanswered(4.25)                # a call that ended unanswered after 4.25 s
-    left = expected_in(estimate.typical(), age_s=0.0, oldest_out_s=0.03)
+    due_in = expected_in(estimate.typical(), age_s=0.0, oldest_out_s=0.03)
     wait = worth_waiting(estimate, age_s=0.0, oldest_out_s=0.03, left_s=time_to_deadline)
 
 Why: a request waits for an MLLM call only when the call can plausibly answer within the
@@ -16,9 +16,8 @@ the MLLM's queueing and batching are in them):
   deadline, entered with the time they ran (at least that long). None before any call ended.
   Rounding down, one slow outlier among the first few calls (a cold connection, the model's
   first run) stops counting once a second call is in.
-- `spread`: how far apart the window's latencies lie, from the (1 - `quantile`) quantile to
-  the `quantile`, each taken at the same rank from its end (0 while those ranks meet: the
-  first few calls).
+- `spread`: how far apart the window's latencies lie: the `quantile` less the latency at the
+  same rank from the other end (0 while those ranks meet: the first few calls).
 - A call still out for `b` seconds has not answered in `b`: the MLLM takes at least that now.
 
 `expected_in` turns these into the time from now until a call of a given age answers: on
@@ -27,7 +26,7 @@ measured yet, as long again as it has run (so a new call with nothing known is w
 and a call that outlived one request's wait is not waited for by the next); never sooner
 than the oldest call still out says. `worth_waiting` waits when that is within the time left
 and the spread is too: an MLLM that batches answers a call when the batch it fell into ends,
-so its latencies spread over a batch's compute (hundreds of milliseconds on a CPU), and a call
+so its latencies spread over a batch's compute, and a call
 near the typical latency is then as likely to land a batch later as within the budget; with
 latencies that close together (a steady device, a fast MLLM) the expectation holds.
 """
@@ -66,10 +65,10 @@ class LatencyEstimate:
     def _add(self, seconds: float) -> None:
         self._samples.append(max(0.0, seconds))
         ordered = sorted(self._samples)
-        high = max(0, math.floor(self._quantile * len(ordered)) - 1)
-        low = min(len(ordered) - 1 - high, high)  # the same rank from the other end
-        self._typical = ordered[high]
-        self._spread = ordered[high] - ordered[low]
+        rank = max(0, math.floor(self._quantile * len(ordered)) - 1)
+        mirror = len(ordered) - 1 - rank  # the same rank from the other end
+        self._typical = ordered[rank]
+        self._spread = ordered[max(rank, mirror)] - ordered[min(rank, mirror)]
 
     def typical(self) -> float | None:
         """[s] the `quantile` of the window's latencies (rounded down to a sample); None
@@ -77,8 +76,8 @@ class LatencyEstimate:
         return self._typical
 
     def spread(self) -> float:
-        """[s] the `quantile` of the window's latencies less the (1 - `quantile`) quantile,
-        taken at the same rank from the other end; 0 while the two ranks meet."""
+        """[s] between the `quantile` of the window's latencies and the latency at the same
+        rank from the other end; 0 while the two ranks meet."""
         return self._spread
 
 
@@ -87,16 +86,16 @@ def expected_in(typical_s: float | None, *, age_s: float, oldest_out_s: float = 
     given the typical latency (`LatencyEstimate.typical`) and how long the oldest call still
     out has run (`oldest_out_s`, this one included)."""
     if typical_s is not None and age_s < typical_s:
-        left = typical_s - age_s  # on schedule
+        due = typical_s - age_s  # on schedule
     else:
-        left = age_s  # overdue, or nothing measured: as long again as it has run
-    return max(left, oldest_out_s - age_s, 0.0)
+        due = age_s  # overdue, or nothing measured: as long again as it has run
+    return max(due, oldest_out_s - age_s, 0.0)
 
 
 def worth_waiting(estimate: LatencyEstimate, *, age_s: float, oldest_out_s: float,
                   left_s: float) -> bool:
     """Whether a request with `left_s` [s] to its deadline should wait for a call that has
-    run `age_s`: when the call is expected within that time (`expected_in`) and the
-    estimate's latencies spread no wider than it, so that the expectation can be trusted."""
+    run `age_s`: when the call is expected sooner (`expected_in`) and the estimate's
+    latencies spread no wider than that time, so that the expectation can be trusted."""
     return (expected_in(estimate.typical(), age_s=age_s, oldest_out_s=oldest_out_s) < left_s
             and estimate.spread() <= left_s)

@@ -58,8 +58,8 @@ class GatewayMetrics:
         self.mllm_waits = Counter("dual_aeb_gateway_mllm_waits_total",
                                   "requests with a running MLLM call to wait for, by what came "
                                   "of it: answered, failed, late (waited to the deadline) or "
-                                  "skipped (it could not answer in time)", ["outcome"],
-                                  registry=r)
+                                  "skipped (expected too late, or the latencies too spread "
+                                  "to tell)", ["outcome"], registry=r)
         self.mllm_call_latency = Histogram("dual_aeb_gateway_mllm_call_seconds",
                                            "time from sending an MLLM call to its answer "
                                            "(answered calls), by replica", ["upstream"],

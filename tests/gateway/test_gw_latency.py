@@ -96,12 +96,17 @@ def _window(*latencies_s: float) -> LatencyEstimate:
     return estimate
 
 
-def test_the_spread_runs_from_the_low_quantile_to_the_high_one() -> None:
+def test_the_spread_runs_between_the_same_rank_from_either_end() -> None:
     assert LatencyEstimate().spread() == 0.0
     assert _window(0.5, 1.5, 1.0).spread() == 0.0  # the ranks meet: too few to tell
-    spread = _window(*(1.0 + 0.05 * k for k in range(16)))  # 1.0 ... 1.75 s
-    assert spread.typical() == pytest.approx(1.65)  # the 14th of 16
-    assert spread.spread() == pytest.approx(1.65 - 1.10)  # down to the 3rd
+    batching = _window(*(1.0 + 0.05 * k for k in range(16)))  # 1.0 ... 1.75 s
+    assert batching.typical() == pytest.approx(1.65)  # the 14th of 16
+    assert batching.spread() == pytest.approx(1.65 - 1.10)  # against the 3rd
+    low = LatencyEstimate(window=16, quantile=0.3)
+    for k in range(16):
+        low.answered(1.0 + 0.05 * k)
+    assert low.typical() == pytest.approx(1.15)  # the 4th
+    assert low.spread() == pytest.approx(1.60 - 1.15)  # against the 13th
     steady = _window(*(1.21 + 0.002 * (k % 10) for k in range(16)))
     assert steady.spread() < 0.02
 
@@ -118,10 +123,20 @@ def test_a_call_near_the_typical_latency_of_a_batching_mllm_is_not_waited_for() 
     """Latencies spread over 0.75 s (calls landing in one batch or the next): the typical
     latency says 30 ms to go, but the spread is far wider than the 45 ms left, so the
     expectation is not to be trusted; with 1 s left it would be."""
-    spread = _window(*(1.0 + 0.05 * k for k in range(16)))
-    assert expected_in(spread.typical(), age_s=1.62) == pytest.approx(0.03)
-    assert not worth_waiting(spread, age_s=1.62, oldest_out_s=1.62, left_s=0.045)
-    assert worth_waiting(spread, age_s=1.62, oldest_out_s=1.62, left_s=1.0)
+    batching = _window(*(1.0 + 0.05 * k for k in range(16)))
+    assert expected_in(batching.typical(), age_s=1.62) == pytest.approx(0.03)
+    assert not worth_waiting(batching, age_s=1.62, oldest_out_s=1.62, left_s=0.045)
+    assert worth_waiting(batching, age_s=1.62, oldest_out_s=1.62, left_s=1.0)
+
+
+def test_the_spread_is_held_to_the_time_left() -> None:
+    """The same expectation (10 ms to go) over latencies 40 ms or 50 ms apart: with 45 ms
+    left the first is waited for, the second not."""
+    for apart_s, waits in ((0.040, True), (0.050, False)):
+        window = _window(*[1.2] * 8, *[1.2 + apart_s] * 8)
+        assert window.spread() == pytest.approx(apart_s)
+        age = window.typical() - 0.01
+        assert worth_waiting(window, age_s=age, oldest_out_s=age, left_s=0.045) is waits
 
 
 def test_a_fast_mllm_is_waited_for_and_nothing_measured_is_too_at_first() -> None:
