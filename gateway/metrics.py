@@ -68,6 +68,11 @@ class GatewayMetrics:
                                            "the latency the gateway expects of a replica's "
                                            "MLLM call (NaN before any call ended)",
                                            ["upstream"], registry=r)
+        self.mllm_latency_spread = Gauge("dual_aeb_gateway_mllm_latency_spread_seconds",
+                                         "how far apart a replica's recent MLLM call "
+                                         "latencies lie: a request waits for a call only "
+                                         "within its budget of both", ["upstream"],
+                                         registry=r)
         self.replica_inflight = Gauge("dual_aeb_gateway_mllm_replica_inflight",
                                       "MLLM calls in flight, by replica", ["upstream"],
                                       registry=r)
@@ -123,12 +128,13 @@ class GatewayMetrics:
         return self._child(self.mllm_call_latency, replica)
 
     def watch_replica(self, replica: Replica) -> None:
-        """The replica's gauges (breaker state, latency estimate, calls in flight), read from
-        it when scraped, its info line, and its call counters at 0."""
+        """The replica's gauges (breaker state, latency estimate and spread, calls in flight),
+        read from it when scraped, its info line, and its call counters at 0."""
         name = replica.name
         self.breaker.labels(name).set_function(lambda: int(replica.breaker.state))
         self.mllm_latency_estimate.labels(name).set_function(
             lambda: math.nan if (t := replica.latency.typical()) is None else t)
+        self.mllm_latency_spread.labels(name).set_function(replica.latency.spread)
         self.replica_inflight.labels(name).set_function(lambda: replica.inflight)
         self.replica_info.labels(name, replica.url or "").set(1)
         for outcome in REPLICA_OUTCOMES:

@@ -260,6 +260,8 @@ def test_a_call_near_the_typical_latency_of_a_batching_mllm_is_not_waited_for(
     gw.decide("car", 2.0, ahead_m=15.0)
     assert gw.sample("dual_aeb_gateway_mllm_latency_estimate_seconds",
                      upstream="mllm-0") == pytest.approx(1.65)
+    assert gw.sample("dual_aeb_gateway_mllm_latency_spread_seconds",
+                     upstream="mllm-0") == pytest.approx(0.55)
     late = gw.sample("dual_aeb_gateway_mllm_waits_total", outcome="late")  # the first call's
     joined = gw.decide("car", 3.62, ahead_m=15.0)
     assert joined.timings_ms.mllm is None and joined.timings_ms.total == 0.0
