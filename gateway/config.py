@@ -188,9 +188,8 @@ class GatewaySettings(BaseSettings):
                                          description="the latency estimate is this quantile of "
                                          "that window, its spread the distance to the latency "
                                          "at the same rank from the other end: a request "
-                                         "waits for a call only when "
-                                         "it can plausibly answer within its budget and the "
-                                         "spread is within it too")
+                                         "waits for a call only when it can plausibly answer "
+                                         "within its budget and the spread is within it too")
     window_frames: int = Field(5, ge=1, le=32,
                                description="frames per MLLM window: the paper's Bench2Drive "
                                "windows hold 5")

@@ -26,9 +26,9 @@ measured yet, as long again as it has run (so a new call with nothing known is w
 and a call that outlived one request's wait is not waited for by the next); never sooner
 than the oldest call still out says. `worth_waiting` waits when that is within the time left
 and the spread is too: an MLLM that batches answers a call when the batch it fell into ends,
-so its latencies spread over a batch's compute, and a call
-near the typical latency is then as likely to land a batch later as within the budget; with
-latencies that close together (a steady device, a fast MLLM) the expectation holds.
+so its latencies spread over a batch's compute, and a call near the typical latency is then
+as likely to land a batch later as within the budget; with latencies that close together (a
+steady device, a fast MLLM) the expectation holds.
 """
 
 from __future__ import annotations
