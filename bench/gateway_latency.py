@@ -42,6 +42,8 @@ from pathlib import Path
 
 import httpx
 
+from bench.machine import cpu_model
+
 REPO = Path(__file__).resolve().parents[1]
 PLAN = [{"t": 0.5 * i, "x": 5.0 * i, "y": 0.0} for i in range(1, 7)]
 SCENES = {
@@ -154,15 +156,6 @@ def summarise(rounds: list[dict], budget_ms: float) -> dict:
         "over_budget": sum(v > budget_ms for v in via), "sources": sources,
         "fallbacks": fallbacks,
     }
-
-
-def cpu_model() -> str:
-    """The CPU's model name (Linux), else the platform's processor string."""
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    return platform.processor() or "unknown CPU"
 
 
 def over_budget_counter(client: httpx.Client, gateway: str) -> float:

@@ -37,8 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.machine import machine
 from bench.prepare_gaps import spin
-from bench.rule_latency import machine
 from services.common.cpu import custom_slices, set_slice
 
 __all__ = ["ARMS", "main"]

@@ -25,7 +25,7 @@ from pathlib import Path
 
 from bench.gateway_latency import pct
 from bench.live import free_port, live
-from bench.rule_transports import machine
+from bench.machine import machine
 from gateway.clients import MLLM_CLIENTS, HttpMllmClient
 from proto import InferRequest
 
@@ -115,10 +115,10 @@ def main(argv: list[str] | None = None) -> int:
         results = asyncio.run(measure(f"http://127.0.0.1:{port}", request, args.calls,
                                       args.rounds, args.batch, args.seed))
     print(f"MLLM call, {args.frames} frames of {FRAME_SIZE} px ({size} bytes), {args.calls} "
-          f"calls x {args.rounds} rounds per client\nmachine: {machine()}\n")
+          f"calls x {args.rounds} rounds per client\nmachine: {machine(load=True)}\n")
     print(table(results, args.batch))
     if args.out:
-        args.out.write_text(json.dumps({"machine": machine(), "frames": args.frames,
+        args.out.write_text(json.dumps({"machine": machine(load=True), "frames": args.frames,
                                         "batch": args.batch, "results": results}, indent=2))
     return 0
 

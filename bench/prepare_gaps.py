@@ -20,8 +20,8 @@ import gc
 import time
 from collections.abc import Callable
 
+from bench.machine import machine
 from bench.request_cost import KINDS, _bodies
-from bench.rule_latency import machine
 
 __all__ = ["main", "spin"]
 

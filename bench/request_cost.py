@@ -38,7 +38,7 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
-from bench.rule_latency import machine
+from bench.machine import machine
 
 __all__ = ["STAGES", "main"]
 

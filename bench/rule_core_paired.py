@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.rule_latency import machine
+from bench.machine import machine
 from bench.scenes import loadtest_scenes, road_scene
 from proto import RuleDecision, Scene
 from services.rule_aeb import RuleConfig

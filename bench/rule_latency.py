@@ -22,7 +22,6 @@ import functools
 import gc
 import http.client
 import os
-import platform
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -31,20 +30,10 @@ from urllib.parse import urlsplit
 import numpy as np
 
 from bench.live import serve
+from bench.machine import machine
 from bench.scenes import road_scene
 from proto import Scene
 from services.rule_aeb import assess
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
-        cpu = names[0] if names else cpu
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
 def percentiles(samples: list[float]) -> tuple[float, float]:

@@ -26,8 +26,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import os
-import platform
 import random
 import statistics
 import time
@@ -38,6 +36,7 @@ import httpx
 
 from bench.gateway_latency import pct
 from bench.live import serve
+from bench.machine import machine
 from bench.scenes import road_scene
 from gateway.http11 import Http11Pool
 
@@ -142,20 +141,6 @@ async def measure(base: str, body: bytes, calls: int, rounds: int, seed: int) ->
             for name in clients}
 
 
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    return f"{cpu}, {os.cpu_count()} cores, load average {load:.2f}, Python " \
-           f"{platform.python_version()}"
-
-
 def table(results: dict) -> str:
     rows = ["| client | p50 [ms] | p90 [ms] | p99 [ms] | client CPU [ms/call] | p50 - http11 "
             "[ms] (range over rounds) |", "|---|---|---|---|---|---|"]
@@ -179,10 +164,10 @@ def main(argv: list[str] | None = None) -> int:
     with serve("rule") as base:
         results = asyncio.run(measure(base, body, args.calls, args.rounds, args.seed))
     print(f"rule-service call, {args.agents} agents ({len(body)} bytes), {args.calls} calls x "
-          f"{args.rounds} rounds per client\nmachine: {machine()}\n")
+          f"{args.rounds} rounds per client\nmachine: {machine(load=True)}\n")
     print(table(results))
     if args.out:
-        args.out.write_text(json.dumps({"machine": machine(), "agents": args.agents,
+        args.out.write_text(json.dumps({"machine": machine(load=True), "agents": args.agents,
                                         "results": results}, indent=2))
     return 0
 

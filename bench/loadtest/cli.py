@@ -219,7 +219,7 @@ def _local_pid(url: str) -> int | None:
 
 
 def _machine() -> dict:
-    from bench.gateway_latency import cpu_model
+    from bench.machine import cpu_model
 
     load = os.getloadavg()
     return {"cpu": cpu_model(), "arch": platform.machine(), "cores": os.cpu_count(),
