@@ -91,10 +91,12 @@ def check_content_type(content_type: str | None) -> None:
 _DUPLICATE = re.compile(r'Detected duplicate key "(.*)" at line \d+ column \d+\Z', re.DOTALL)
 
 
-def reject_duplicate_keys(body: bytes, title: str) -> None:
+def reject_duplicate_keys(body: bytes, title: str, *, parsed: bool = False) -> None:
     """Raise a 422 ValidationError naming the key when a JSON object in `body` repeats one
     (pydantic's parser keeps the last). Bodies that are not JSON pass: the model's own
-    validation names their error.
+    validation names their error. With `parsed` (the body is JSON: the model parsed it),
+    any other refusal of the parser's is one too (`json_invalid`, its message given), so a
+    parser whose message no longer reads as below fails closed, not open.
 
     jiter (the parser pydantic-core uses, as its own package) refuses a repeat while it
     parses, naming the first one in document order; the values it builds are dropped."""
@@ -102,13 +104,18 @@ def reject_duplicate_keys(body: bytes, title: str) -> None:
         jiter.from_json(body, catch_duplicate_keys=True)
     except ValueError as exc:
         repeated = _DUPLICATE.match(str(exc))
-        if repeated is None:
+        if repeated is not None:
+            key = json.loads(f'"{repeated.group(1)}"')  # (the escapes resolved)
+            details = InitErrorDetails(type=PydanticCustomError(
+                "duplicate_key", "key {key!r} appears twice in one JSON object", {"key": key}),
+                loc=(key,), input=key)
+        elif parsed:
+            details = InitErrorDetails(type=PydanticCustomError(
+                "json_invalid", "Invalid JSON: {error}", {"error": str(exc)[:200]}),
+                loc=(), input=None)
+        else:
             return  # not JSON, or nested too deep
-        key = json.loads(f'"{repeated.group(1)}"')  # (the escapes resolved)
-        raise ValidationError.from_exception_data(title, [InitErrorDetails(
-            type=PydanticCustomError("duplicate_key", "key {key!r} appears twice in one JSON "
-                                     "object", {"key": key}),
-            loc=(key,), input=key)]) from None
+        raise ValidationError.from_exception_data(title, [details]) from None
 
 
 def _errors(exc: ValidationError | RequestValidationError) -> list[dict[str, Any]]:
@@ -141,7 +148,7 @@ def validate_body(body: bytes, model: type[M], limits: Limits) -> M:
     """`body` validated as `model` under `limits`, a key given twice refused; raises
     pydantic's ValidationError (422). What every route and fast path parses with."""
     parsed = model.model_validate_json(body, context={"limits": limits})
-    reject_duplicate_keys(body, model.__name__)
+    reject_duplicate_keys(body, model.__name__, parsed=True)
     return parsed
 
 

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
-from services.common.http import reject_duplicate_keys
+from proto import Limits
+from services.common import http
+from services.common.http import reject_duplicate_keys, validate_body
 
 
 def _refused(body: bytes) -> str:
@@ -45,3 +48,19 @@ def test_the_first_repeat_in_parse_order_is_named() -> None:
                                   b'{"a": 1', b"[" * 100_000])
 def test_what_repeats_no_key_passes(body: bytes) -> None:
     reject_duplicate_keys(body, "Thing")  # a body that is not JSON is the model's to refuse
+
+
+class Thing(BaseModel):
+    a: int
+
+
+def test_a_parsed_body_the_parser_still_refuses_fails_closed(monkeypatch) -> None:
+    # as if a newer jiter worded its duplicate-key message otherwise: the repeat is still
+    # refused (422), not let through with the last value
+    monkeypatch.setattr(http, "_DUPLICATE", re.compile(r"(?!)"))
+    with pytest.raises(ValidationError) as info:
+        validate_body(b'{"a": 1, "a": 2}', Thing, Limits())
+    (error,) = info.value.errors()
+    assert error["type"] == "json_invalid" and "duplicate" in error["msg"]
+    assert validate_body(b'{"a": 1}', Thing, Limits()).a == 1
+    reject_duplicate_keys(b"not json", "Thing")  # unparsed: still the model's to refuse
