@@ -149,8 +149,9 @@ services:
       DUAL_AEB_GATEWAY_CONNECTIONS__ALLOW_UNAUTHENTICATED_BIND: "true"
       DUAL_AEB_GATEWAY_PORT: "8100"
       DUAL_AEB_GATEWAY_RULE_URL: http://rule:8101
-      # Host names clients may use: loopback (the published port) and the service's own name
-      DUAL_AEB_GATEWAY_ALLOWED_HOSTS: 127.0.0.1,localhost,::1,gateway
+      # Host names clients may use: loopback (the published port) and the service's own name;
+      # a port published off loopback (DUAL_AEB_BIND) needs the names its clients use added
+      DUAL_AEB_GATEWAY_ALLOWED_HOSTS: "${DUAL_AEB_GATEWAY_ALLOWED_HOSTS:-127.0.0.1,localhost,::1,gateway}"
       # the MLLM replicas, comma-separated (the `replicas` profile: add mllm-2, mllm-3)
       DUAL_AEB_GATEWAY_MLLM_URLS: "${DUAL_AEB_GATEWAY_MLLM_URLS:-http://mllm:8102}"
       DUAL_AEB_GATEWAY_LOG_PATH: /var/lib/dual-aeb/decisions.jsonl

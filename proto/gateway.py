@@ -30,7 +30,7 @@ class FallbackReason(StrEnum):
     MLLM_SATURATED = "mllm_saturated"  # mllm_max_inflight calls out: no call sent
     MLLM_TIMEOUT = "mllm_timeout"  # the call outlived its own deadline (mllm_deadline_ms)
     MLLM_ERROR = "mllm_error"  # the MLLM answered an error, or refused this input
-    MLLM_UNAVAILABLE = "mllm_unavailable"  # not there (refused, 503), or its breaker is open
+    MLLM_UNAVAILABLE = "mllm_unavailable"  # refused, 503 without Retry-After; or breaker open
     OUT_OF_ORDER = "out_of_order"  # behind its stream's clock: the MLLM is not asked for it
     RULE_SERVICE_UNAVAILABLE = "rule_service_unavailable"
 
