@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import importlib.util
 import os
 import platform
 import sys
@@ -26,6 +27,19 @@ __all__ = ["add_arguments", "run"]
 PROG = "dual-aeb loadtest"
 DEFAULT_GATEWAY = "http://127.0.0.1:8100"
 RULE_PORT, MLLM_PORT = 8101, 8102  # `dual-aeb up`'s
+DEFAULT_STREAMS = 20
+# flags that shape the stack `--start-stack` starts, and their defaults there; without it
+# each is refused, so that none is silently ignored
+STACK_DEFAULTS = {"stack_mllm": "embedded", "mllm_nice": MLLM_NICE, "mllm_cpu_idle": True,
+                  "prepare_workers": PREPARE_WORKERS, "mllm_replicas": 1,
+                  "fake_mllm_delay_s": 0.2, "ready_timeout_s": 300.0}
+# what to do instead, for services started by hand
+_BY_HAND = {
+    "mllm_nice": "start the MLLM with the niceness you want (`dual-aeb up --mllm-nice`)",
+    "mllm_cpu_idle": "start the MLLM as you want it (`dual-aeb up --no-mllm-cpu-idle`)",
+    "prepare_workers": "give the gateway `--prepare-workers` yourself",
+    "mllm_replicas": "give --mllm-url once per replica",
+}
 
 
 class UsageError(Exception):
@@ -44,31 +58,36 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     target.add_argument("--start-stack", action="store_true",
                         help="start rule, MLLM (and profile proxy) and gateway on free ports "
                         "for the test, stop them after")
-    target.add_argument("--stack-mllm", choices=MLLM_KINDS, default="embedded",
-                        help="with --start-stack: the MLLM service (embedded: `dual-aeb serve "
-                        "mllm`, its default model on this machine; fake: gateway.fakes "
-                        "answering after --fake-mllm-delay-s; none: the rule path only)")
-    target.add_argument("--mllm-nice", type=niceness_value, default=MLLM_NICE,
-                        help="with --start-stack: the MLLM services' niceness, in the stack's "
-                        "one session, as `dual-aeb up --mllm-nice`")
-    target.add_argument("--mllm-cpu-idle", action=argparse.BooleanOptionalAction, default=True,
-                        help="with --start-stack: the embedded MLLM's threads at SCHED_IDLE, as "
-                        "`dual-aeb up --mllm-cpu-idle`")
-    target.add_argument("--prepare-workers", type=workers_value, default=PREPARE_WORKERS,
-                        help="with --start-stack: the gateway's prepare workers, as `dual-aeb "
-                        "up --prepare-workers` (0: the gateway calls the rule service)")
-    target.add_argument("--mllm-replicas", type=int, default=1,
-                        help="with --start-stack: MLLM replicas (each with its own profile "
-                        "proxy under --mllm-profile), the gateway calling each")
-    target.add_argument("--fake-mllm-delay-s", type=float, default=0.2,
-                        help="[s] with --stack-mllm fake: its answer time")
+    target.add_argument("--stack-mllm", choices=MLLM_KINDS,
+                        help="with --start-stack: the MLLM service (embedded, the default: "
+                        "`dual-aeb serve mllm`, its default model on this machine; fake: "
+                        "gateway.fakes answering after --fake-mllm-delay-s; none: the rule "
+                        "path only)")
+    target.add_argument("--mllm-nice", type=niceness_value,
+                        help=f"with --start-stack: the MLLM services' niceness (default "
+                        f"{MLLM_NICE}), in the stack's one session, as `dual-aeb up --mllm-nice`")
+    target.add_argument("--mllm-cpu-idle", action=argparse.BooleanOptionalAction,
+                        help="with --start-stack: the embedded MLLM's threads at SCHED_IDLE (on "
+                        "by default), as `dual-aeb up --mllm-cpu-idle`")
+    target.add_argument("--prepare-workers", type=workers_value,
+                        help=f"with --start-stack: the gateway's prepare workers (default "
+                        f"{PREPARE_WORKERS}), as `dual-aeb up --prepare-workers` (0: the "
+                        "gateway calls the rule service)")
+    target.add_argument("--mllm-replicas", type=int,
+                        help="with --start-stack: MLLM replicas (default 1; each with its own "
+                        "profile proxy under --mllm-profile), the gateway calling each")
+    target.add_argument("--fake-mllm-delay-s", type=float,
+                        help=f"[s] with --stack-mllm fake: its answer time (default "
+                        f"{STACK_DEFAULTS['fake_mllm_delay_s']:g})")
     target.add_argument("--mllm-profile", choices=sorted(PROFILES),
                         help="with --start-stack: hold every MLLM answer to the paper's "
                         "latency for that device (a profile, reported as one)")
-    target.add_argument("--ready-timeout-s", type=float, default=300.0,
-                        help="[s] how long started services may take to be ready")
+    target.add_argument("--ready-timeout-s", type=float,
+                        help=f"[s] with --start-stack: how long started services may take to "
+                        f"be ready (default {STACK_DEFAULTS['ready_timeout_s']:g})")
     load = parser.add_argument_group("load")
-    load.add_argument("--streams", type=int, default=20, help="vehicle streams")
+    load.add_argument("--streams", type=int,
+                      help=f"vehicle streams (default {DEFAULT_STREAMS}; or --sweep)")
     load.add_argument("--hz", type=float, default=20.0, help="[1/s] requests per stream")
     load.add_argument("--duration", type=float, default=30.0,
                       help="[s] per stream count")
@@ -103,9 +122,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _counts(args: argparse.Namespace) -> list[int]:
     if args.sweep is None:
-        if args.streams < 1:
+        streams = DEFAULT_STREAMS if args.streams is None else args.streams
+        if streams < 1:
             raise UsageError("--streams: must be at least 1")
-        return [args.streams]
+        return [streams]
+    if args.streams is not None:
+        raise UsageError("--streams: not with --sweep, which names the stream counts")
     try:
         counts = sorted({int(part) for part in args.sweep.split(",") if part.strip()})
     except ValueError:
@@ -128,55 +150,75 @@ def _check(args: argparse.Namespace) -> list[int]:
         ("--frame-hz", 0 < args.frame_hz <= 1 / SCENE_STEP_S,
          f"must be in (0, {1 / SCENE_STEP_S:g}]"),
         ("--layouts", args.layouts >= 1, "must be at least 1"),
-        ("--timeout-s", args.timeout_s > 0, "must be positive"),
+        ("--timeout-s", 0 < args.timeout_s <= 3600, "must be in (0, 3600] seconds"),
         ("--warmup-s", 0 <= args.warmup_s <= 3600, "must be in [0, 3600] seconds"),
-        ("--settle-s", args.settle_s >= 0, "must not be negative"),
-        ("--scrape-s", args.scrape_s > 0, "must be positive"),
-        ("--fake-mllm-delay-s", args.fake_mllm_delay_s >= 0, "must not be negative"),
+        ("--settle-s", 0 <= args.settle_s <= 3600, "must be in [0, 3600] seconds"),
+        ("--scrape-s", 0 < args.scrape_s <= 3600, "must be in (0, 3600] seconds"),
     ]
     for flag, ok, why in checks:
         if not ok:
             raise UsageError(f"{flag}: {why}")
     counts = _counts(args)
+    given = [name for name in STACK_DEFAULTS if getattr(args, name) is not None]
+    if not args.start_stack:
+        if args.mllm_profile:
+            raise UsageError("--mllm-profile: needs --start-stack; for services you started, "
+                             "run `python -m bench.loadtest.profile` in front of each MLLM "
+                             "replica yourself (docs/loadtest.md)")
+        if given:
+            name = given[0]
+            flag = _flag(name) if name != "mllm_cpu_idle" or args.mllm_cpu_idle \
+                else "--no-mllm-cpu-idle"
+            instead = _BY_HAND.get(name, "it shapes only the stack the test starts")
+            raise UsageError(f"{flag}: needs --start-stack; for services you started, "
+                             f"{instead}")
+    for name, default in STACK_DEFAULTS.items():
+        if getattr(args, name) is None:
+            setattr(args, name, default)
+    stack_checks = [
+        ("--fake-mllm-delay-s", 0 <= args.fake_mllm_delay_s <= 3600,
+         "must be in [0, 3600] seconds"),
+        ("--ready-timeout-s", 0 < args.ready_timeout_s <= 24 * 3600,
+         "must be in (0, 86400] seconds"),
+        ("--mllm-replicas", 1 <= args.mllm_replicas <= MAX_REPLICAS,
+         f"must be in [1, {MAX_REPLICAS}]"),
+    ]
+    for flag, ok, why in stack_checks:
+        if not ok:
+            raise UsageError(f"{flag}: {why}")
     if args.start_stack:
         for flag in ("url", "rule_url", "mllm_url"):
             if getattr(args, flag) is not None:
-                raise UsageError(f"--{flag.replace('_', '-')}: not with --start-stack, which "
-                                 "starts its own services")
+                raise UsageError(f"{_flag(flag)}: not with --start-stack, which starts its own "
+                                 "services")
         if args.mllm_profile and args.stack_mllm == "none":
             raise UsageError("--mllm-profile: needs an MLLM (--stack-mllm embedded or fake)")
-        if not 1 <= args.mllm_replicas <= MAX_REPLICAS:
-            raise UsageError(f"--mllm-replicas: must be in [1, {MAX_REPLICAS}]")
         if args.mllm_replicas > 1 and args.stack_mllm == "none":
             raise UsageError("--mllm-replicas: needs an MLLM (--stack-mllm embedded or fake)")
-    elif args.mllm_profile:
-        raise UsageError("--mllm-profile: needs --start-stack; for services you started, run "
-                         "`python -m bench.loadtest.profile` in front of each MLLM replica "
-                         "yourself (docs/loadtest.md)")
-    elif args.mllm_nice != MLLM_NICE:
-        raise UsageError("--mllm-nice: needs --start-stack; for services you started, start "
-                         "the MLLM with the niceness you want (`dual-aeb up --mllm-nice`)")
-    elif not args.mllm_cpu_idle:
-        raise UsageError("--no-mllm-cpu-idle: needs --start-stack; for services you started, "
-                         "start the MLLM as you want it (`dual-aeb up --no-mllm-cpu-idle`)")
-    elif args.prepare_workers != PREPARE_WORKERS:
-        raise UsageError("--prepare-workers: needs --start-stack; for a gateway you started, "
-                         "give it `--prepare-workers` yourself")
-    elif args.mllm_replicas != 1:
-        raise UsageError("--mllm-replicas: needs --start-stack; for replicas you started, "
-                         "give --mllm-url once per replica")
     for flag in ("url", "rule_url", "mllm_url"):
         value = getattr(args, flag)
         for one in value if isinstance(value, list) else [value]:
-            parts = urlsplit(one) if one else None
-            if parts is not None and (parts.scheme != "http" or not parts.hostname):
-                raise UsageError(f"--{flag.replace('_', '-')}: expected http://host:port, got "
-                                 f"{one!r}")
+            if one and not _http_url(one):
+                raise UsageError(f"{_flag(flag)}: expected http://host:port, got {one!r}")
     if args.mllm_url is not None:
         given = [url.rstrip("/") for url in args.mllm_url]
         if len(set(given)) != len(given):
             raise UsageError(f"--mllm-url: a replica is given twice: {given}")
     return counts
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _http_url(url: str) -> bool:
+    """Whether `url` is http:// with a host and, if it names one, a valid port."""
+    try:
+        parts = urlsplit(url)
+        parts.port  # noqa: B018 - raises ValueError for a port that is not one
+    except ValueError:
+        return False
+    return parts.scheme == "http" and bool(parts.hostname)
 
 
 def _writable(out: Path) -> None:
@@ -445,14 +487,24 @@ def _summary_lines(report: dict) -> list[str]:
     return lines
 
 
+# what a run imports beyond the base install (module -> package): the histograms, the
+# renderer's frames and the plot; checked before the run, not found missing after it
+RUN_PACKAGES = {"hdrh": "hdrhistogram", "PIL": "pillow", "matplotlib": "matplotlib"}
+
+
+def _check_packages() -> None:
+    """UsageError naming every package of `RUN_PACKAGES` this environment lacks."""
+    missing = [package for module, package in RUN_PACKAGES.items()
+               if importlib.util.find_spec(module) is None]
+    if missing:
+        raise UsageError(f"needs {', '.join(missing)}: pip install 'dual-aeb[bench]' "
+                         f"(or: pip install {' '.join(missing)})")
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         counts = _check(args)
-        try:
-            import hdrh  # noqa: F401
-        except ImportError:
-            raise UsageError("needs the hdrhistogram package: pip install "
-                             "'dual-aeb[bench]' (or: pip install hdrhistogram)") from None
+        _check_packages()
         _writable(args.out)
         stack = None
         if args.start_stack:

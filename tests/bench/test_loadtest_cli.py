@@ -50,6 +50,21 @@ def _dead_url() -> str:
     (["--start-stack", "--stack-mllm", "none", "--mllm-replicas", "2"], "--mllm-replicas"),
     (["--mllm-url", "http://127.0.0.1:1", "--mllm-url", "ftp://host:2"], "--mllm-url"),
     (["--mllm-url", "http://127.0.0.1:1", "--mllm-url", "http://127.0.0.1:1/"], "--mllm-url"),
+    (["--url", "http://127.0.0.1:abc"], "--url"),
+    (["--rule-url", "http://127.0.0.1:70000"], "--rule-url"),
+    (["--settle-s", "inf"], "--settle-s"),
+    (["--scrape-s", "nan"], "--scrape-s"),
+    (["--timeout-s", "inf"], "--timeout-s"),
+    (["--start-stack", "--ready-timeout-s", "inf"], "--ready-timeout-s"),
+    (["--start-stack", "--fake-mllm-delay-s", "inf"], "--fake-mllm-delay-s"),
+    (["--sweep", "5,10", "--streams", "20"], "--streams"),
+    (["--stack-mllm", "fake"], "--stack-mllm"),
+    (["--fake-mllm-delay-s", "0.5"], "--fake-mllm-delay-s"),
+    (["--ready-timeout-s", "10"], "--ready-timeout-s"),
+    (["--mllm-nice", "10"], "--mllm-nice"),
+    (["--prepare-workers", "2"], "--prepare-workers"),
+    (["--mllm-cpu-idle"], "--mllm-cpu-idle"),
+    (["--mllm-replicas", "1"], "--mllm-replicas"),
 ])
 def test_bad_flags_are_one_line_naming_the_flag(extra: list[str], flag: str, tmp_path: Path,
                                                 capsys: pytest.CaptureFixture[str]) -> None:
@@ -73,6 +88,17 @@ def test_an_out_dir_that_cannot_be_written_is_named(tmp_path: Path,
     assert main(["loadtest", "--out", str(blocker / "sub"), "--url", _dead_url()]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith("dual-aeb loadtest: --out: "), err
+
+
+def test_a_missing_package_is_named_before_the_run(tmp_path: Path,
+                                                   monkeypatch: pytest.MonkeyPatch,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """Every package a run needs is checked up front, not found missing after the run."""
+    monkeypatch.setitem(loadtest_cli.RUN_PACKAGES, "dual_aeb_no_such_module", "no-such-package")
+    assert main(["loadtest", "--out", str(tmp_path), "--url", _dead_url()]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == ("dual-aeb loadtest: needs no-such-package: pip install 'dual-aeb[bench]' "
+                   "(or: pip install no-such-package)")
 
 
 @pytest.mark.parametrize(("extra", "flag"), [
