@@ -63,7 +63,7 @@ from proto import Action, InferResponse, RuleDecision, Source
 
 __all__ = ["SEVERITY", "ArbitrationConfig", "Basis", "Final", "Verdict", "arbitrate",
            "arbitrate_with", "is_fresh", "mllm_due", "rule_signal", "signal_problem",
-           "verdict_action"]
+           "verdict_action", "verdict_may_move"]
 
 SEVERITY: dict[Action, int] = {Action.NORMAL: 0, Action.EARLY_WARNING: 1,
                                Action.EMERGENCY_BRAKING: 2}
@@ -288,6 +288,30 @@ def arbitrate(rule: RuleDecision, verdict: Verdict | None = None, *,
                            f"judged {verdict.judged_agent_id or 'no agent'} and may not lower it "
                            f"to {y.value}", "judged_other_agent")
     return mllm_decides(f"{word} de-escalates {x.value} -> {y.value}")
+
+
+def verdict_may_move(rule: RuleDecision, judged_action: Action | None,
+                     judged_agent_id: str | None, *,
+                     config: ArbitrationConfig | None = None) -> bool:
+    """Whether some fresh verdict over a prompt that judged `judged_action` (for the
+    critical agent `judged_agent_id`) could make `arbitrate`'s action other than the rule's:
+    what makes waiting for a running call worth anything. Not under the safety floor; an
+    escalation needs room above the rule's action (and, unless `escalate_echoes`, above the
+    judged one); a de-escalation needs the prompt to have shown that action for that agent
+    (unless `deescalate_unseen`)."""
+    config = config or ArbitrationConfig()
+    x = SEVERITY[Action(rule.action)]
+    top = SEVERITY[Action.EMERGENCY_BRAKING]
+    judged = None if judged_action is None else SEVERITY[Action(judged_action)]
+    contact = _contact_s(rule)
+    if x == top and contact is not None and contact <= config.hard_brake_floor_s:
+        return False
+    if x < top and config.allow_escalation \
+            and (config.escalate_echoes or judged is None or judged < top):
+        return True
+    return x > 0 and config.allow_deescalation \
+        and (config.deescalate_unseen or judged is None
+             or (judged >= x and judged_agent_id == rule.critical_agent_id))
 
 
 def arbitrate_with(rule: RuleDecision, newest: Verdict | None, judging: Verdict | None = None,

@@ -25,7 +25,7 @@ __all__ = ["REPLICA_OUTCOMES", "WAIT_OUTCOMES", "GatewayMetrics"]
 
 REPLICA_OUTCOMES = ("ok", "timeout", "error", "unavailable", "busy")
 
-WAIT_OUTCOMES = ("answered", "failed", "late", "skipped")
+WAIT_OUTCOMES = ("answered", "failed", "late", "skipped", "unneeded")
 # [s] from a fast GPU's tens of milliseconds to the paper's Jetson Orin (3.87 s)
 MLLM_BUCKETS = (0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 10.0)
 
@@ -57,9 +57,10 @@ class GatewayMetrics:
                                      "unavailable, busy)", ["upstream", "outcome"], registry=r)
         self.mllm_waits = Counter("dual_aeb_gateway_mllm_waits_total",
                                   "requests with a running MLLM call to wait for, by what came "
-                                  "of it: answered, failed, late (waited to the deadline) or "
+                                  "of it: answered, failed, late (waited to the deadline), "
                                   "skipped (expected too late, or the latencies too spread "
-                                  "to tell)", ["outcome"], registry=r)
+                                  "to tell) or unneeded (no verdict on its prompt could "
+                                  "change the answer)", ["outcome"], registry=r)
         self.mllm_call_latency = Histogram("dual_aeb_gateway_mllm_call_seconds",
                                            "time from sending an MLLM call to its answer "
                                            "(answered calls), by replica", ["upstream"],

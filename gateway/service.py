@@ -66,7 +66,15 @@ from proto import (
 )
 from services.common.http import Overloaded, ServiceError
 
-from .arbitration import SEVERITY, Final, Verdict, arbitrate_with, is_fresh, mllm_due
+from .arbitration import (
+    SEVERITY,
+    Final,
+    Verdict,
+    arbitrate_with,
+    is_fresh,
+    mllm_due,
+    verdict_may_move,
+)
 from .breaker import CircuitBreaker
 from .clients import LocalRuleClient, MllmClient, RuleClient, UpstreamError
 from .config import GatewaySettings
@@ -118,7 +126,7 @@ class _MllmPath:
     verdict: Verdict | None = None
     fallback: FallbackReason | None = None
     call: str = "not_due"  # what this request did: not_due, no_frame, off, sent, joined, ...
-    wait: str | None = None  # for a running call: answered, failed, late, skipped
+    wait: str | None = None  # for a running call: answered, failed, late, skipped, unneeded
     waited_ms: float | None = None
     replica: str | None = None  # where the call this request sent or joined went
     verdict_replica: str | None = None  # the replica whose verdict `verdict` is
@@ -527,7 +535,13 @@ class DecideService:
                     self.metrics.mllm_call("error").inc()
 
         if task is not None:
-            await self._await_call(task, deadline, path)
+            judged = state.inflight_judged or (None, None)
+            if not task.done() and not verdict_may_move(rule, *judged,
+                                                        config=self._arbitration):
+                # its verdict, whatever it says, leaves this answer's action the rule's
+                path.wait, path.fallback = "unneeded", FallbackReason.MLLM_PENDING
+            else:
+                await self._await_call(task, deadline, path)
             if task.done():
                 outcome = task.result()
                 if outcome.kind == "ok" and outcome.episode == state.episode:
@@ -602,6 +616,7 @@ class DecideService:
                                                    Action(asked.action), asked.critical_agent_id,
                                                    state.episode, sent_at))
         state.inflight = task
+        state.inflight_judged = (Action(asked.action), asked.critical_agent_id)
         self._calls[task] = replica
         replica.sent(task, at=sent_at)
         task.add_done_callback(self._call_done)

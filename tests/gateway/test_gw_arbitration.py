@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import subprocess
 import sys
 
@@ -16,6 +17,7 @@ from gateway.arbitration import (
     arbitrate_with,
     rule_signal,
     verdict_action,
+    verdict_may_move,
 )
 from gateway.config import GatewaySettings
 from proto import Action, Source
@@ -286,3 +288,27 @@ def test_rule_signals_stay_on_their_side_of_the_threshold(bad: dict) -> None:
         ArbitrationConfig(**bad)
     with pytest.raises(ValueError, match="brake_threshold"):
         GatewaySettings(log_path=None, **bad)
+
+
+CONFIGS = [ArbitrationConfig(**dict(zip(
+    ("allow_escalation", "allow_deescalation", "escalate_echoes", "deescalate_unseen"), flags,
+    strict=True)))
+    for flags in itertools.product((True, False), repeat=4)] + [FLOOR]
+
+
+@pytest.mark.parametrize("config", CONFIGS, ids=range(len(CONFIGS)))
+def test_a_verdict_may_move_the_action_exactly_when_one_of_them_does(
+        config: ArbitrationConfig) -> None:
+    """`verdict_may_move` against `arbitrate` itself: for every rule decision (each action,
+    inside and outside the floor), every prompt (each judged action or none, for the rule's
+    critical agent or another) and every verdict the MLLM can give (each answer, its head
+    agreeing or not), it is true exactly when some verdict ends in another action."""
+    rules = [rule_decision(N), rule_decision(W, 2.5), rule_decision(E, 1.5),
+             rule_decision(E, 0.8)]
+    for rule, judged, agent in itertools.product(rules, (None, N, W, E), ("veh-7", "veh-9")):
+        moved = {arbitrate(rule, verdict(answer, p, judged=judged, agent=agent),
+                           config=config).action
+                 for answer in (N, W, E) for p in (0.2, 0.7)} - {Action(rule.action)}
+        may = verdict_may_move(rule, None if judged is None else Action(judged), agent,
+                               config=config)
+        assert may == bool(moved), (rule.action, rule.time_to_collision, judged, agent)

@@ -114,15 +114,24 @@ def test_normal_path(urls: dict[str, str]) -> None:
         assert truck["rule"]["action"] == "emergency_braking"
         assert (truck["action"], truck["brake"], truck["source"]) == ("early_warning", False,
                                                                       "mllm")
-        # contact in ~0.3 s: the safety floor keeps the emergency brake
+        # contact in ~0.3 s: the safety floor keeps the emergency brake, so no verdict could
+        # change the answer and the request does not wait for its call
         close, _ = post(client, gw, decide_body("n-3", 0.0, ahead_m=7.0))
         assert close["rule"]["time_to_collision"] <= 1.0
         assert (close["action"], close["brake"], close["source"]) == ("emergency_braking",
                                                                       True, "rule")
-        assert "safety floor" in close["reason"] and close["brake_signal"] == 1.0
+        assert close["fallback_reason"] == "mllm_pending" and close["timings_ms"]["mllm"] is None
+        assert metric(client, gw, 'dual_aeb_gateway_mllm_waits_total{outcome="unneeded"}') == 1
+        end = time.monotonic() + 5.0  # its call answers in the background
+        while metric(client, gw, 'dual_aeb_gateway_mllm_calls_total{outcome="ok"}') < 5:
+            assert time.monotonic() < end, "the floor's call never answered"
+            time.sleep(0.02)
+        # the next request has that verdict (early warning), and the floor overrides it
+        closer, _ = post(client, gw, decide_body("n-3", 0.05, ahead_m=7.0))
+        assert (closer["action"], closer["source"]) == ("emergency_braking", "rule")
+        assert "safety floor" in closer["reason"] and closer["brake_signal"] == 1.0
         assert metric(client, gw, 'dual_aeb_gateway_decisions_total{action="early_warning"'
                       ',source="mllm"}') == 4
-        assert metric(client, gw, "dual_aeb_gateway_mllm_calls_total{outcome=\"ok\"}") == 5
         bad = client.post(gw + "/v1/decide", json={"stream_id": "x", "timestamp": 0})
         assert bad.status_code == 422 and "scene" in bad.text
         big = client.post(gw + "/v1/decide", content=b"x" * 4_100_000,

@@ -267,3 +267,30 @@ def test_a_call_near_the_typical_latency_of_a_batching_mllm_is_not_waited_for(
     assert joined.timings_ms.mllm is None and joined.timings_ms.total == 0.0
     assert (joined.source, joined.fallback_reason) == (Source.RULE, FallbackReason.MLLM_PENDING)
     assert gw.sample("dual_aeb_gateway_mllm_waits_total", outcome="late") == late == 1
+
+
+@pytest.mark.parametrize(("now", "waits"), [("early_warning", True),
+                                             ("emergency_braking", False)])
+def test_a_call_whose_verdict_could_not_change_the_answer_is_not_waited_for(
+        gateways: list[Gateway], now: str, waits: bool) -> None:
+    """A call goes out with the rules warning (its request, with too little time to wait, answers
+    at once); 10 ms later a request joins it with 45 ms to go, and the call is known to answer
+    in 30 ms. If the rules still warn, it waits. If they now brake, no verdict on a warning
+    prompt may lower that brake, and none can raise it: it answers at once (`unneeded`)."""
+    rule = FakeRule(rule_decision("early_warning", 2.5))
+    gw = Gateway(FakeMllm("normal", p=0.05, delay_s=0.03), rule=rule)
+    gateways.append(gw)
+    assert gw.decide("car", 0.0, ahead_m=15.0).timings_ms.mllm == 30.0  # measured: 30 ms
+    sender = gw.decide("car", 4.0, ahead_m=15.0, budget_ms=15.0)  # its verdict stale by now
+    assert sender.timings_ms.mllm is None and sender.fallback_reason is FallbackReason.MLLM_PENDING
+    rule.decision = rule_decision(now, 2.5 if now == "early_warning" else 1.5)
+    joined = gw.decide("car", 4.01, ahead_m=15.0)
+    if waits:
+        assert joined.timings_ms.mllm == pytest.approx(20.0)
+        assert joined.source is Source.MLLM and joined.fallback_reason is None
+        assert gw.sample("dual_aeb_gateway_mllm_waits_total", outcome="unneeded") == 0
+    else:
+        assert joined.timings_ms.mllm is None and joined.timings_ms.total == 0.0
+        assert joined.action == "emergency_braking" and joined.source is Source.RULE
+        assert joined.fallback_reason is FallbackReason.MLLM_PENDING
+        assert gw.sample("dual_aeb_gateway_mllm_waits_total", outcome="unneeded") == 1
