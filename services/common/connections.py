@@ -24,10 +24,14 @@ class ConnectionSettings(BaseModel):
                                   "close")
     keep_alive_s: float = Field(5.0, gt=0, le=300, description="[s] an idle connection "
                                 "between requests is closed after this")
+    max_header_bytes: int = Field(64 * 1024, ge=1024, le=16 * 1024 * 1024,
+                                  description="[bytes] a request's line and headers; past it "
+                                  "431 and close")
     max_connections: int = Field(1024, ge=1, description="open connections; each one more "
                                  "closes the longest-idle connection")
-    max_concurrency: int = Field(256, ge=1, description="requests in progress at once; one more "
-                              "is answered 503 with Retry-After")
+    max_concurrency: int = Field(256, ge=1, description="complete requests in progress at "
+                                 "once (a body still arriving does not count); one more is "
+                                 "answered 503 with Retry-After")
     auth_tokens_file: Path | None = Field(
         None, description="file of 'NAME SHA256HEX' lines (dual-aeb token new NAME): every "
         "request but /healthz and /readyz needs Authorization: Bearer <token> (401 else); "

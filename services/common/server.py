@@ -10,11 +10,17 @@ idle sockets refuse everyone. Here:
   to the end of the body. Past either it is answered 408 and closed.
 - `keep_alive_s`: an idle connection between requests is closed after this (uvicorn's own
   keep-alive timeout).
+- `max_header_bytes`: a request line and headers longer than this are answered 431 and the
+  connection closed (httptools buffers a header until it ends, so one endless header would
+  otherwise grow without bound until the header timeout). Counted over the reads that
+  carry headers only; the read in which a request begins is not counted, so the bound is
+  this plus one read.
 - `max_connections`: above it, each new connection closes the longest-idle one (idle: no
   request in the application; a half-sent request counts as idle since its first byte), so a
   client that sends a complete request promptly is never refused for lack of sockets.
-- `max_concurrency`: requests inside the application at once, counted by `RequestLimit`;
-  one more is answered 503 with `Retry-After` at once.
+- `max_concurrency`: complete requests inside the application at once, counted by
+  `RequestLimit` (a request still sending its body does not count); one more is answered
+  503 with `Retry-After` at once.
 
 `serve(app, host=..., port=..., connections=...)` runs uvicorn with `GuardedHttpProtocol`
 (uvicorn's httptools protocol plus the timers above) and `RequestLimit` around the app.
@@ -38,6 +44,9 @@ __all__ = ["ConnectionSettings", "GuardedHttpProtocol", "RequestLimit", "guarded
 
 _TIMEOUT_408 = (b"HTTP/1.1 408 Request Timeout\r\ncontent-type: text/plain; charset=utf-8\r\n"
                 b"content-length: 24\r\nconnection: close\r\n\r\nrequest was not complete")
+_TOO_LARGE_431 = (b"HTTP/1.1 431 Request Header Fields Too Large\r\ncontent-type: text/plain; "
+                  b"charset=utf-8\r\ncontent-length: 25\r\nconnection: close\r\n\r\n"
+                  b"request headers too large")
 
 
 class GuardedHttpProtocol(HttpToolsProtocol):
@@ -52,6 +61,8 @@ class GuardedHttpProtocol(HttpToolsProtocol):
         self._limits = connections
         self._read_timer: Any = None
         self._idle_since: float | None = None  # None while a request is in the application
+        self._in_head = False  # a request has begun and its headers are not complete
+        self._head_bytes = 0  # [bytes] read while in a request's head (not its first read)
 
     # -- connection life ------------------------------------------------------------------
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
@@ -60,6 +71,17 @@ class GuardedHttpProtocol(HttpToolsProtocol):
         self._arm(self._limits.header_timeout_s)
         if len(self.connections) > self._limits.max_connections:
             self._evict_longest_idle()
+
+    def data_received(self, data: bytes) -> None:
+        in_head = self._in_head  # (a read in which a request begins is not counted)
+        super().data_received(data)
+        if in_head and self._in_head:
+            self._head_bytes += len(data)
+            if self._head_bytes > self._limits.max_header_bytes \
+                    and not self.transport.is_closing():
+                self._disarm()
+                self.transport.write(_TOO_LARGE_431)
+                self.transport.close()
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._disarm()
@@ -97,18 +119,20 @@ class GuardedHttpProtocol(HttpToolsProtocol):
     # -- parser callbacks -------------------------------------------------------------------
     def on_message_begin(self) -> None:
         super().on_message_begin()
+        self._in_head, self._head_bytes = True, 0
         # received now: the app may start on it only after other ready callbacks
         self.scope.setdefault("state", {})[RECEIVED_AT] = time.perf_counter()
         if self._read_timer is None:  # a request's first byte after an idle keep-alive
             self._arm(self._limits.header_timeout_s)
 
     def on_headers_complete(self) -> None:
+        self._in_head = False
         self._arm(self._limits.body_timeout_s)
-        self._idle_since = None
         super().on_headers_complete()
 
     def on_message_complete(self) -> None:
         self._disarm()
+        self._idle_since = None  # (a request still sending its body stays idle: evictable)
         super().on_message_complete()
 
     def on_response_complete(self) -> None:
@@ -118,7 +142,16 @@ class GuardedHttpProtocol(HttpToolsProtocol):
 
 class RequestLimit:
     """ASGI middleware: at most `limit` HTTP requests in the application; one more gets 503
-    with `Retry-After: 1` without reaching it. Lifespan and other scopes pass through."""
+    with `Retry-After: 1`. Lifespan and other scopes pass through.
+
+    A request counts once it is complete: at once when it has no body, else when the
+    application reads its last body byte. One still sending its body costs nothing but its
+    socket, and is bounded by `body_timeout_s`; counted from its headers, a few hundred
+    bodies left half-sent would refuse every other client until they time out. A request
+    over the limit when its body is complete is answered the 503 then, and the application
+    sees the client leave (`http.disconnect`; what it sends after is dropped). An answer
+    the application gives before reading the body (413 on the declared length) is not
+    counted."""
 
     def __init__(self, app: Callable, limit: int) -> None:
         self.app = app
@@ -129,15 +162,59 @@ class RequestLimit:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        if self.active >= self.limit:
-            await send_json(send, 503, "too many requests in progress; retry",
-                            [(b"retry-after", b"1")])
+        if not _has_body(scope):
+            if not self._admit():
+                await _refuse(send)
+                return
+            try:
+                await self.app(scope, receive, send)
+            finally:
+                self.active -= 1
             return
-        self.active += 1
+        counted = refused = False
+
+        async def receive_counted() -> dict:
+            nonlocal counted, refused
+            if refused:
+                return {"type": "http.disconnect"}
+            message = await receive()
+            if message["type"] == "http.request" and not message.get("more_body", False) \
+                    and not counted:
+                if not self._admit():
+                    refused = True
+                    await _refuse(send)
+                    return {"type": "http.disconnect"}
+                counted = True
+            return message
+
+        async def send_unless_refused(message: dict) -> None:
+            if not refused:
+                await send(message)
+
         try:
-            await self.app(scope, receive, send)
+            await self.app(scope, receive_counted, send_unless_refused)
         finally:
-            self.active -= 1
+            if counted:
+                self.active -= 1
+
+    def _admit(self) -> bool:
+        if self.active >= self.limit:
+            return False
+        self.active += 1
+        return True
+
+
+def _has_body(scope: Scope) -> bool:
+    """Whether the request carries a body (HTTP/1.1: a Transfer-Encoding, or a
+    Content-Length above 0)."""
+    for name, value in scope.get("headers", ()):
+        if name == b"transfer-encoding" or (name == b"content-length" and value.strip() != b"0"):
+            return True
+    return False
+
+
+async def _refuse(send: Callable) -> None:
+    await send_json(send, 503, "too many requests in progress; retry", [(b"retry-after", b"1")])
 
 
 def uvicorn_options(connections: ConnectionSettings) -> dict[str, Any]:

@@ -193,3 +193,64 @@ def test_the_request_limit_counts_requests_not_sockets() -> None:
         assert fast.status_code == 503 and fast.headers["retry-after"] == "1"
         for s in idle:
             s.close()
+
+
+def test_a_request_still_sending_its_body_holds_no_place() -> None:
+    """With room for one request: one whose body is half-sent does not refuse another; when
+    its body completes while another is inside, it is the one refused (503), then."""
+    limits = ConnectionSettings(max_concurrency=1, body_timeout_s=30)
+    with _server(limits) as port:
+        half = _connect(port)
+        half.sendall(REQUEST + b"content-length: 4\r\n\r\n{}")  # two bytes of four
+        time.sleep(0.1)
+        url = f"http://127.0.0.1:{port}"
+        assert httpx.post(url + "/echo", content=b"{}").status_code == 200
+
+        async def completed_while_full() -> tuple[httpx.Response, bytes]:
+            async with httpx.AsyncClient(base_url=url) as client:
+                slow = asyncio.create_task(client.post("/slow", content=b"{}"))
+                await asyncio.sleep(0.2)
+                half.sendall(b"  ")  # its body complete, with the slow one inside
+                answer = await asyncio.to_thread(half.recv, 4096)
+                return await slow, answer
+
+        slow, answer = asyncio.run(completed_while_full())
+        assert slow.status_code == 200
+        assert answer.startswith(b"HTTP/1.1 503") and b"retry-after: 1" in answer.lower()
+        half.close()
+
+
+def test_at_the_connection_cap_a_half_sent_body_is_idle_and_goes_first() -> None:
+    """A connection still sending its body holds no request in the application: at the cap
+    it is closed like an idle one, the oldest first."""
+    limits = ConnectionSettings(max_connections=4, body_timeout_s=30, keep_alive_s=30)
+    with _server(limits) as port:
+        halves = []
+        for _ in range(4):
+            s = _connect(port)
+            s.sendall(REQUEST + b"content-length: 4\r\n\r\n{}")
+            halves.append(s)
+            time.sleep(0.05)
+        newcomer = _connect(port)
+        newcomer.sendall(REQUEST + b"content-length: 2\r\n\r\n{}")
+        assert newcomer.recv(4096).startswith(b"HTTP/1.1 200")
+        assert _closed_within(halves[0], 3.0) == b""  # closed for the newcomer, no answer
+        for s in [newcomer, *halves]:
+            s.close()
+
+
+def test_headers_past_their_cap_are_431_and_closed() -> None:
+    """A header that never ends, sent over many reads, is cut off near `max_header_bytes`
+    (httptools would buffer it until the header timeout); headers within it are served."""
+    limits = ConnectionSettings(max_header_bytes=4096, header_timeout_s=30)
+    with _server(limits) as port:
+        ok = _connect(port)
+        ok.sendall(REQUEST + b"x-pad: " + b"a" * 3000 + b"\r\ncontent-length: 2\r\n\r\n{}")
+        assert ok.recv(4096).startswith(b"HTTP/1.1 200")
+        ok.close()
+        endless = _connect(port)
+        endless.sendall(REQUEST + b"x-pad: ")  # the read that begins it: not counted
+        for _ in range(5):  # 5 kB more in reads of their own, past the cap after the fifth
+            time.sleep(0.05)
+            endless.sendall(b"a" * 1024)
+        assert _closed_within(endless, 3.0).startswith(b"HTTP/1.1 431")
