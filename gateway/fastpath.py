@@ -2,9 +2,11 @@
 
 A well-formed body is parsed here and given to the same `DecideService.decide_deferred` the
 route calls (with prepare workers, the body goes unparsed to `DecideService.decide_body`); a
-body that does not validate, a request the stream's state refuses, or a service not ready
-goes on to the FastAPI route (`services.common.fastpath`), which answers 413 / 415 / 422 /
-403 / 429 / 503 as documented; a request shed under overload is answered 503 here.
+body that does not validate is answered 422 here with the route's detail (with workers, the
+detail the worker found: the loop does not parse a body to refuse it); a request the
+stream's state refuses, or a service not ready, goes on to the FastAPI route
+(`services.common.fastpath`), which answers 413 / 415 / 403 / 422 / 429 / 503 as documented;
+a request shed under overload is answered 503 here.
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ from proto import DecideRequest, DecideResponse, Limits
 from services.common.asgi import Scope, header, send_body, send_json
 from services.common.fastpath import JsonFastPath
 from services.common.http import Overloaded, ServiceError
+
+from .prepare import Invalid
 
 if TYPE_CHECKING:
     from .service import Decided
@@ -52,12 +56,12 @@ class DecideFastPath(JsonFastPath):
             service.decide_deferred, request, received_at=received_at))
 
     async def _decided(self, scope: Scope, send: Send,
-                       decide: Callable[..., Awaitable[Decided | None]]) -> bool:
+                       decide: Callable[..., Awaitable[Decided | Invalid | None]]) -> bool:
         """Answer with `decide(client_request_id=..., client=...)`, or decline (False) when
-        it refuses the request: a body that does not validate (None) or that the stream's
-        state refuses (ValidationError, ServiceError), which the route answers (422 naming
-        the field, 403, 429). A request shed (`Overloaded`) is answered here, 503 at once:
-        the route would parse it."""
+        the stream's state refuses the request (ValidationError, ServiceError), which the
+        route answers (422 naming the field, 403, 429). A request shed (`Overloaded`) is
+        answered here, 503 at once, and a body a worker found invalid (`Invalid`) 422 with
+        its detail: the route would parse it."""
         client_request_id = (header(scope, b"x-request-id") or "")[:128] or None
         try:
             decided = await decide(client_request_id=client_request_id,
@@ -70,6 +74,9 @@ class DecideFastPath(JsonFastPath):
             return False
         if decided is None:
             return False
+        if isinstance(decided, Invalid):
+            await send_json(send, 422, decided.detail)
+            return True
         await self._send(send, client_request_id, *decided)
         return True
 

@@ -9,7 +9,7 @@ loop only moves bytes.
 
     workers = PrepareWorkers(2, limits=settings.limits, digest=True)
     await workers.start(warm_up_body)            # spawned, each answered one body
-    prepared = await workers.prepare(body, timeout_s=0.02)   # None: invalid body
+    prepared = await workers.prepare(body, timeout_s=0.02)   # or Invalid (the 422's detail)
     sent = workers.send(body, timeout_s=0.02)   # or: its answer awaited, again if need be
     prepared = await sent.answer(0.02)           # TimeoutError: it may still come
     sent.drop()
@@ -27,12 +27,15 @@ would inherit it).
 
 The loop sends each body with its length and the time (`time.monotonic`, the same clock in
 every process) after which the worker could no longer answer it in time (the end of the
-wait less the worker's mean time per body); the worker answers each in order with a
-length-prefixed pickle: ("ok", Prepared), ("invalid", None), ("error", text) or, for a body
-it reached too late and skipped, ("expired", None), with its time on the body. A body goes
-to the worker that would answer first by the bodies it holds and its mean time per body,
-and to none when every worker already holds `max_held` bodies, or when none is idle and
-none would answer in time (`WorkersBusy`: the caller prepares it itself). So no queue
+wait less the time one body takes); the worker answers each in order with a
+length-prefixed pickle: ("ok", Prepared), ("invalid", Invalid), ("error", text) or, for a body
+it reached too late and skipped, ("expired", None), with its time on the body. The time one
+body takes is one estimate for all the workers, which are alike: the median of the last
+`COST_WINDOW` bodies any of them answered (`CostEstimate`), so that a few costly bodies (a
+scene at every cap) do not make every later body look too slow to send, and each answer
+moves it. A body goes to the worker that would answer first by the bodies it holds, and to
+none when every worker already holds `max_held` bodies, or when none is idle and none
+would answer in time (`WorkersBusy`: the caller prepares it itself). So no queue
 builds up behind a worker longer than a request can wait, and no worker's time goes to an
 answer that would come after its wait (the loop would prepare that body too); one that
 arrives after its request gave up is dropped. A worker that exits fails its outstanding
@@ -55,6 +58,7 @@ import os
 import pickle
 import signal
 import socket
+import statistics
 import struct
 import subprocess
 import sys
@@ -66,10 +70,10 @@ from typing import Any
 from proto import Limits
 from services.common.cpu import custom_slices, set_slice
 
-from .prepare import Prepared, prepare
+from .prepare import Invalid, Prepared, prepare
 
-__all__ = ["HUNG_S", "RESTART_DELAY_S", "RESTART_MAX_S", "Expired", "PrepareWorkers", "Sent",
-           "WorkerGone", "WorkersBusy", "main"]
+__all__ = ["COST_WINDOW", "HUNG_S", "RESTART_DELAY_S", "RESTART_MAX_S", "CostEstimate",
+           "Expired", "PrepareWorkers", "Sent", "WorkerGone", "WorkersBusy", "main"]
 
 logger = logging.getLogger("dual_aeb.gateway")
 
@@ -77,7 +81,7 @@ RESTART_DELAY_S = 1.0  # [s] before a worker that exited is started again; doubl
 RESTART_MAX_S = 30.0  # each start that did not get it ready, up to this
 HUNG_S = 5.0  # [s] a worker that has held a body this long is killed (and restarted)
 START_TIMEOUT_S = 60.0  # [s] for a new worker to import and answer its first body
-COST_SMOOTHING = 0.2  # weight of the newest body in a worker's running mean time per body
+COST_WINDOW = 32  # the bodies answered last, whose median time is the estimate of one's
 MAX_HELD = 16  # bodies a worker holds at most (about 40 ms of work); past it the loop prepares
 _HEAD = struct.Struct("!I")  # an answer's length
 _REQUEST = struct.Struct("!Id")  # a body's length, and when it expires (time.monotonic)
@@ -97,6 +101,20 @@ class Expired(TimeoutError):
     """The worker reached the body after the time it was given and skipped it."""
 
 
+class CostEstimate:
+    """[s] what preparing one body costs here (`s`): the median time of the last `window`
+    bodies the workers answered (valid or not; a body skipped or failed on says nothing), 0
+    before the first."""
+
+    def __init__(self, window: int = COST_WINDOW) -> None:
+        self._times: deque[float] = deque(maxlen=window)
+        self.s = 0.0
+
+    def record(self, busy_s: float) -> None:
+        self._times.append(busy_s)
+        self.s = statistics.median(self._times)
+
+
 class Sent:
     """A body at a worker: its answer, awaited as long as its caller chooses (`answer`, again
     after a TimeoutError), then dropped (`drop`: an answer that comes later is discarded)."""
@@ -110,8 +128,8 @@ class Sent:
         """No answer yet: the worker may still prepare it."""
         return not self._future.done()
 
-    async def answer(self, timeout_s: float) -> Prepared | None:
-        """The body's `Prepared` (None: it does not validate), waited for at most
+    async def answer(self, timeout_s: float) -> Prepared | Invalid:
+        """The body's `Prepared` (`Invalid`: it does not validate), waited for at most
         `timeout_s`. Raises TimeoutError (no answer yet: it may still come), `Expired` and
         `WorkerGone` (the worker exited, or failed on the body)."""
         if not self._future.done():
@@ -122,7 +140,7 @@ class Sent:
         if kind == "ok":
             return value
         if kind == "invalid":
-            return None
+            return value
         if kind == "expired":  # it reached the body as the wait was ending
             raise Expired(f"prepare worker {self.worker} reached the body too late")
         raise WorkerGone(f"prepare worker {self.worker} failed on a body: {value}")
@@ -134,16 +152,16 @@ class Sent:
 class _Worker:
     """One worker process and the loop's end of its socketpair."""
 
-    def __init__(self, index: int, argv: list[str]) -> None:
+    def __init__(self, index: int, argv: list[str], cost: CostEstimate) -> None:
         self.index = index
         self._argv = argv
+        self._cost = cost  # the time one body takes, shared by the workers
         self._proc: subprocess.Popen[bytes] | None = None
         self._writer: asyncio.StreamWriter | None = None
         self.reader: asyncio.Task[None] | None = None
         # each body it holds: the future of its answer, and when it was sent (time.monotonic)
         self._pending: deque[tuple[asyncio.Future[Any], float]] = deque()
         self.ready = False  # answered a body well since it was started (its warm-up body)
-        self.cost_s = 0.0  # [s] running mean of its time per body (wall clock, its own)
         self.answered = 0  # bodies it answered, over its restarts (skipped ones included)
 
     @property
@@ -156,7 +174,7 @@ class _Worker:
 
     def expected_s(self) -> float:
         """[s] until it would answer one more body: those it holds, then that one."""
-        return (len(self._pending) + 1) * self.cost_s
+        return (len(self._pending) + 1) * self._cost.s
 
     @property
     def pid(self) -> int | None:
@@ -187,16 +205,16 @@ class _Worker:
     def submit(self, body: bytes, *, timeout_s: float,
                warm_up: bool = False) -> asyncio.Future[Any]:
         """Send `body`; the future gets the worker's answer, (kind, value). The worker skips
-        the body ("expired") if it reaches it too late to answer within `timeout_s` (by its
-        mean time per body, when it holds others). Until it has answered its
+        the body ("expired") if it reaches it too late to answer within `timeout_s` (by the
+        time one body takes, when it holds others). Until it has answered its
         warm-up body (`warm_up`) a worker takes nothing else."""
         if self._writer is None or self._writer.is_closing() or not (self.ready or warm_up):
             raise WorkerGone(f"prepare worker {self.index} is not running")
-        # it skips the body once it could not answer in time, past the wait less its mean
-        # time per body; an idle one gets the whole wait (else a mean left high by a stall
+        # it skips the body once it could not answer in time, past the wait less the time one
+        # body takes; an idle one gets the whole wait (else an estimate left high by a stall
         # would have it skip every body, and never measure one again)
         now = time.monotonic()
-        expiry = now + timeout_s - (self.cost_s if self._pending else 0.0)
+        expiry = now + timeout_s - (self._cost.s if self._pending else 0.0)
         future: asyncio.Future[Any] = asyncio.get_running_loop().create_future()
         self._pending.append((future, now))
         self._writer.write(_REQUEST.pack(len(body), expiry) + body)
@@ -210,8 +228,7 @@ class _Worker:
                 future, _ = self._pending.popleft()
                 self.answered += 1
                 if kind in ("ok", "invalid"):  # (a body it skipped or failed on says nothing)
-                    self.cost_s = busy_s if not self.ready \
-                        else self.cost_s + COST_SMOOTHING * (busy_s - self.cost_s)
+                    self._cost.record(busy_s)
                     self.ready = self.ready or kind == "ok"
                 if not future.done():
                     future.set_result((kind, value))
@@ -272,7 +289,8 @@ class PrepareWorkers:
         self._max_held = max_held
         argv = ["--limits", limits.model_dump_json(), "--nice", str(nice)] \
             + (["--digest"] if digest else [])
-        self._workers = [_Worker(i, argv) for i in range(count)]
+        self.cost = CostEstimate()
+        self._workers = [_Worker(i, argv, self.cost) for i in range(count)]
         self._warm_up_body = b""
         self._restarts: set[asyncio.Task[None]] = set()
         self._closing = False
@@ -281,10 +299,8 @@ class PrepareWorkers:
         return len(self._workers)
 
     def cost_s(self) -> float:
-        """[s] the running workers' mean time per body (0 with none): about what preparing
-        a body costs here."""
-        costs = [w.cost_s for w in self._workers if w.running and w.ready]
-        return sum(costs) / len(costs) if costs else 0.0
+        """[s] what preparing a body costs here (`CostEstimate`), 0 with no worker running."""
+        return self.cost.s if self.running else 0.0
 
     @property
     def running(self) -> int:
@@ -348,8 +364,8 @@ class PrepareWorkers:
             delay = RESTART_DELAY_S if worker.ready else min(2 * delay, RESTART_MAX_S)
 
     def send(self, body: bytes, *, timeout_s: float, queue: bool = False) -> Sent:
-        """`body` sent to the worker that would answer first (by the bodies it holds and its
-        mean time per body), to be answered within `timeout_s`. Raises `WorkerGone` (no
+        """`body` sent to the worker that would answer first (by the bodies it holds), to be
+        answered within `timeout_s`. Raises `WorkerGone` (no
         worker running) or `WorkersBusy` (each holds `max_held` bodies, or none is idle and
         none would answer within `timeout_s`: nothing sent; with `queue`, never: the body
         waits behind the others)."""
@@ -360,14 +376,15 @@ class PrepareWorkers:
         if not room:
             raise WorkersBusy(f"every prepare worker holds {self._max_held} bodies")
         worker = min(room, key=_Worker.expected_s)
-        # an idle worker always takes the body: its mean could otherwise stay high for good
+        # an idle worker always takes the body: an estimate left high by a stall would
+        # otherwise keep every body from the workers, and so stay high for good
         if not queue and worker.outstanding and worker.expected_s() > timeout_s:
             raise WorkersBusy(f"the quickest prepare worker would answer in "
                               f"{worker.expected_s() * 1e3:.1f} ms")
         return Sent(worker.index, worker.submit(body, timeout_s=timeout_s))
 
-    async def prepare(self, body: bytes, *, timeout_s: float) -> Prepared | None:
-        """The body's `Prepared`, or None when it does not validate: `send`, then its
+    async def prepare(self, body: bytes, *, timeout_s: float) -> Prepared | Invalid:
+        """The body's `Prepared`, or `Invalid` when it does not validate: `send`, then its
         answer within `timeout_s` (a later answer is dropped on arrival). Raises as `send`
         and `Sent.answer` do."""
         sent = self.send(body, timeout_s=timeout_s)
@@ -406,7 +423,7 @@ def _serve(sock: socket.socket, limits: Limits, digest: bool) -> None:
         else:
             try:
                 prepared = prepare(body, limits=limits, assess=decide, digest=digest)
-                answer = ("ok" if prepared is not None else "invalid", prepared,
+                answer = ("ok" if isinstance(prepared, Prepared) else "invalid", prepared,
                           time.monotonic() - start)
             except Exception as exc:  # a bug on one body must not end the worker
                 answer = ("error", f"{type(exc).__name__}: {exc}", time.monotonic() - start)

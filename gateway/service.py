@@ -82,7 +82,7 @@ from .decision_log import DecisionLog
 from .latency import LatencyEstimate, worth_waiting
 from .loop_share import LoopShare
 from .metrics import GatewayMetrics
-from .prepare import Prepared, RequestHead, budget_hint, input_digest, prepare
+from .prepare import Invalid, Prepared, RequestHead, budget_hint, input_digest, prepare
 from .prepare_workers import Expired, PrepareWorkers, Sent, WorkerGone, WorkersBusy
 from .replicas import Replica, ReplicaSet, replica_name
 from .streams import CachedVerdict, StreamState, StreamTable
@@ -283,21 +283,23 @@ class DecideService:
 
     async def decide_body(self, body: bytes, *, client_request_id: str | None = None,
                           received_at: float | None = None,
-                          client: str | None = None) -> Decided | None:
+                          client: str | None = None) -> Decided | Invalid:
         """`decide_deferred` for a body not yet parsed, with prepare workers
-        (`gateway.prepare_workers`; this service must have them): None when the body does not
-        validate (the caller answers it, naming the field), ValidationError / ServiceError
-        as `check_request` raises, `Overloaded` when it could not be prepared in its budget.
+        (`gateway.prepare_workers`; this service must have them): `Invalid` when the body
+        does not validate (the caller answers its 422 detail, naming the field: this loop
+        never parses it), ValidationError / ServiceError as `check_request` raises,
+        `Overloaded` when it could not be prepared in its budget.
 
         A worker parses the body and makes the rule decision, waited for at most until the
         deadline less `local_rule_reserve_ms` and less what preparing a body costs here (the
-        workers' mean), under the budget the body names, read before it is parsed
+        workers' estimate), under the budget the body names, read before it is parsed
         (`gateway.prepare.budget_hint`). When every worker is busy (`busy`) this loop does it
         itself, a share of the work, the same library on the same settings, with no fallback
-        reason; when no worker is running, one fails or none answers in time, it does so as
-        a fallback (`rule_service_unavailable`). Except when this loop has spent
-        `loop_prepare_share` of its recent time preparing: then a body that was busy or timed
-        out waits at the quickest worker, behind what it holds, until its deadline (`queued`;
+        reason; when no worker is running, one fails, none answers in time or the budget
+        leaves no time to wait for one (`no_time`), it does so as a fallback
+        (`rule_service_unavailable`). Except when this loop has spent `loop_prepare_share` of
+        its recent time preparing: then a body that was busy, timed out or had no time to
+        wait waits at the quickest worker, behind what it holds, until its deadline (`queued`;
         one that timed out keeps its place at its worker unless the worker has skipped it),
         and is shed if none answers by then (`shed`: `Overloaded`, and the worker skips it):
         this loop stays free for every other answer, and no CPU goes to an answer that would
@@ -313,7 +315,8 @@ class DecideService:
         try:
             if timeout > 0:
                 outcome, prepared, sent = await self._from_workers(body, timeout)
-            if outcome in ("busy", "timeout") and self._loop_share.over(self._clock()):
+            if outcome in ("busy", "timeout", "no_time") and workers.running \
+                    and self._loop_share.over(self._clock()):
                 # this loop has prepared its share: the body waits at a worker until its
                 # deadline (the copy a worker holds, if it still may answer it, else a new one)
                 left = deadline - self._clock()
@@ -334,8 +337,9 @@ class DecideService:
                                digest=self._log is not None)
             done = self._clock()
             self._loop_share.spent(done - started, done)
-        if prepared is None:
-            return None
+        if isinstance(prepared, Invalid):
+            return prepared
+        assert prepared is not None
         self.metrics.rule_call(outcome).inc()
         self.check_request(prepared, client)
         fallback = None if outcome in ("ok", "queued", "busy") \
@@ -346,7 +350,7 @@ class DecideService:
 
     async def _from_workers(self, body: bytes, timeout_s: float, *, queue: bool = False,
                             sent: Sent | None = None
-                            ) -> tuple[str, Prepared | None, Sent | None]:
+                            ) -> tuple[str, Prepared | Invalid | None, Sent | None]:
         """(outcome, prepared, the body's copy at a worker if it timed out there) of a wait of
         `timeout_s` for a worker's answer: ok, error, busy or timeout. `sent`: a copy sent
         before, waited for again; if its worker skipped it meanwhile, a new one is sent (with

@@ -17,7 +17,13 @@ from .common import (
     Time,
     finite,
 )
-from .limits import check_cap
+from .limits import (
+    AGENTS_CEILING,
+    POINTS_CEILING,
+    POLYGONS_CEILING,
+    VERTICES_CEILING,
+    check_cap,
+)
 
 __all__ = [
     "Agent",
@@ -36,7 +42,8 @@ Coordinate = Annotated[float, finite(ge=-1e5, le=1e5, description="[m]")]
 # polygon vertices lie within the same +-100 km as every other position (farther ones
 # overflow GEOS's area and validity arithmetic, and mean nothing to a 10 s rollout)
 Vertex = Annotated[list[Coordinate], Field(min_length=2, max_length=2, description="[m] (x, y)")]
-Ring = Annotated[list[Vertex], Field(min_length=3, description="exterior ring, >= 3 vertices")]
+Ring = Annotated[list[Vertex], Field(min_length=3, max_length=VERTICES_CEILING,
+                                     description="exterior ring, >= 3 vertices")]
 Speed = Annotated[float, finite(ge=0, le=100, description="[m/s]")]
 Accel = Annotated[float, finite(ge=-50, le=50, description="[m/s^2]")]
 # TTC bounds and the emergency time: beyond 5 s no AEB rule applies (NCAP warns at 1.7 s), and
@@ -118,7 +125,8 @@ class Agent(StrictModel):
     width: Size
     attributes: AgentAttributes | None = None
     prediction: list[PredictedPose] | None = Field(
-        None, min_length=1, description="future poses; without it the agent moves kinematically")
+        None, min_length=1, max_length=POINTS_CEILING,
+        description="future poses; without it the agent moves kinematically")
 
     @field_validator("prediction")
     @classmethod
@@ -156,9 +164,11 @@ class RuleParams(StrictModel):
 
 class Scene(StrictModel):
     ego: Ego
-    agents: list[Agent] = Field(default_factory=list)
-    plan: list[PlanPoint] = Field(min_length=1, description="the AD model's planned waypoints")
-    drivable_area: list[Ring] | None = Field(None, description="polygons (exterior rings)")
+    agents: list[Agent] = Field(default_factory=list, max_length=AGENTS_CEILING)
+    plan: list[PlanPoint] = Field(min_length=1, max_length=POINTS_CEILING,
+                                  description="the AD model's planned waypoints")
+    drivable_area: list[Ring] | None = Field(None, max_length=POLYGONS_CEILING,
+                                             description="polygons (exterior rings)")
     params: RuleParams | None = None
 
     @field_validator("agents")

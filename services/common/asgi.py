@@ -40,7 +40,7 @@ async def send_body(send: Callable, status: int, body: bytes,
     await send({"type": "http.response.body", "body": body})
 
 
-async def send_json(send: Callable, status: int, detail: str,
+async def send_json(send: Callable, status: int, detail: str | list[dict[str, Any]],
                     headers: Iterable[tuple[bytes, bytes]] = ()) -> None:
     """A whole `{"detail": ...}` answer, as `services.common.http`'s handlers write them."""
     await send_body(send, status, json.dumps({"detail": detail}, separators=(",", ":")).encode(),

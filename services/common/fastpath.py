@@ -2,11 +2,13 @@
 
 Why: FastAPI's per-request machinery (routing, dependency solving, its exception layers)
 costs a few tenths of a millisecond a request, a large share of a service whose work takes
-one or two. A fast path reads a well-formed body itself and answers it. Anything else goes on
-to the FastAPI app unchanged: other routes, and any request the fast path declines (a body
-over the limit, one that does not validate, a service not ready); for those the body read so
-far is replayed, so the app's route and the shared handlers (`services.common.install_common`)
-give their usual 413 / 415 / 422 / 503 answers and the route stays what OpenAPI documents.
+one or two. A fast path reads a well-formed body itself and answers it, and answers a body
+that does not validate 422 with the route's own detail (`services.common.http.error_detail`):
+parsing it a second time in the route would double what a malformed body costs the loop.
+Anything else goes on to the FastAPI app unchanged: other routes, and any request the fast
+path declines (a body over the limit, a service not ready); for those the body read so far
+is replayed, so the app's route and the shared handlers (`services.common.install_common`)
+give their usual 413 / 415 / 503 answers and the route stays what OpenAPI documents.
 A body declared longer than the limit goes to the app unread. An exception in `answer`
 (after the body validated: a bug) is a 500 from the server, not a 422.
 
@@ -17,8 +19,7 @@ A body declared longer than the limit goes to the app unread. An exception in `a
 
     Answer(app, path="/v1/x", model=Request, limits=limits, max_body_bytes=...)
 
-The body is validated here, as the route validates it (`services.common.http.validate_body`);
-one that does not validate goes to the route, which names the field.
+The body is validated here, as the route validates it (`services.common.http.validate_body`).
 """
 
 from __future__ import annotations
@@ -33,8 +34,8 @@ from starlette.types import Receive, Send
 
 from proto import Limits
 
-from .asgi import Scope, header, receipt_time
-from .http import is_json, validate_body
+from .asgi import Scope, header, receipt_time, send_json
+from .http import error_detail, is_json, validate_body
 
 __all__ = ["FastPathApp", "JsonFastPath"]
 
@@ -64,8 +65,9 @@ class JsonFastPath:
                         send: Send) -> bool:
         try:
             parsed = validate_body(body, self._model, self._limits)
-        except ValidationError:
-            return False  # the route names the field
+        except ValidationError as exc:  # the route's answer, naming the field
+            await send_json(send, 422, error_detail(exc))
+            return True
         return await self.answer(scope, parsed, received_at, send)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:

@@ -11,7 +11,8 @@ Exceptions and their status codes, mapped in one place (`install_common`):
      +-- (service subclasses)    e.g. 503 queue full, 504 deadline passed
     pydantic.ValidationError     422  names the field: {"detail": [{"loc": [...], "msg": ...}]}
                                       (a key given twice in one JSON object is one: the
-                                      client meant one of the values, and nothing says which)
+                                      client meant one of the values, and nothing says which;
+                                      past `MAX_LISTED_ERRORS`, one entry counts the rest)
     starlette ClientDisconnect   the client left mid-body: nothing to answer, nothing logged
 
 Bodies are parsed with `parse_body` from the raw bytes (pydantic-core's JSON parser, with the
@@ -38,11 +39,14 @@ from starlette.requests import ClientDisconnect
 
 from proto import Limits
 
-__all__ = ["BodyTooLarge", "Overloaded", "ServiceError", "UnsupportedMediaType",
-           "check_content_type", "install_common", "is_json", "parse_body",
-           "reject_duplicate_keys", "validate_body"]
+__all__ = ["MAX_LISTED_ERRORS", "BodyTooLarge", "Overloaded", "ServiceError",
+           "UnsupportedMediaType", "check_content_type", "error_detail", "install_common",
+           "is_json", "parse_body", "reject_duplicate_keys", "validate_body"]
 
 M = TypeVar("M", bound=BaseModel)
+
+MAX_LISTED_ERRORS = 50  # a 422 names at most this many errors, then counts the others
+_SEPARATORS = frozenset("[, \t\r\n")  # between the objects of a JSON list
 
 
 class ServiceError(Exception):
@@ -118,15 +122,42 @@ def reject_duplicate_keys(body: bytes, title: str, *, parsed: bool = False) -> N
         raise ValidationError.from_exception_data(title, [details]) from None
 
 
-def _errors(exc: ValidationError | RequestValidationError) -> list[dict[str, Any]]:
-    """Pydantic errors without the offending input (it may be megabytes of base64)."""
+def error_detail(exc: ValidationError | RequestValidationError) -> list[dict[str, Any]]:
+    """A 422's `detail`: pydantic's errors without the offending input (it may be megabytes
+    of base64), the first `MAX_LISTED_ERRORS` of them, then one `errors_truncated` entry
+    saying how many more. A body of a hundred thousand unknown keys has as many errors:
+    pydantic-core writes them as JSON at a tenth of what building them as Python objects
+    costs, and only the first few are read back."""
+    if isinstance(exc, ValidationError):
+        count = exc.error_count()
+        errors = _first_errors(exc, MAX_LISTED_ERRORS)
+    else:
+        errors = list(exc.errors())
+        count = len(errors)
     out = []
-    for err in exc.errors():
+    for err in errors[:MAX_LISTED_ERRORS]:
         loc = list(err.get("loc", ()))
         if not loc or loc[0] != "body":
             loc = ["body", *loc]
         out.append({"loc": loc, "msg": err.get("msg", ""), "type": err.get("type", "")})
+    if count > MAX_LISTED_ERRORS:
+        out.append({"loc": ["body"], "type": "errors_truncated",
+                    "msg": f"{count - MAX_LISTED_ERRORS} more errors not listed"})
     return out
+
+
+def _first_errors(exc: ValidationError, n: int) -> list[dict[str, Any]]:
+    """The first `n` of `exc`'s errors, read from its JSON (a list of objects)."""
+    text = exc.json(include_url=False, include_context=False, include_input=False)
+    decoder, errors, at = json.JSONDecoder(), list[dict[str, Any]](), 0
+    while len(errors) < n:
+        while at < len(text) and text[at] in _SEPARATORS:  # past "[", or "," and spaces
+            at += 1
+        if at >= len(text) or text[at] == "]":
+            break
+        error, at = decoder.raw_decode(text, at)
+        errors.append(error)
+    return errors
 
 
 async def parse_body(request: Request, model: type[M], limits: Limits, max_body_bytes: int) -> M:
@@ -161,11 +192,11 @@ def install_common(app: FastAPI, *, registry: CollectorRegistry,
 
     @app.exception_handler(ValidationError)
     async def _validation(_: Request, exc: ValidationError) -> JSONResponse:
-        return JSONResponse(status_code=422, content={"detail": _errors(exc)})
+        return JSONResponse(status_code=422, content={"detail": error_detail(exc)})
 
     @app.exception_handler(RequestValidationError)
     async def _request_validation(_: Request, exc: RequestValidationError) -> JSONResponse:
-        return JSONResponse(status_code=422, content={"detail": _errors(exc)})
+        return JSONResponse(status_code=422, content={"detail": error_detail(exc)})
 
     @app.exception_handler(ClientDisconnect)
     async def _gone(_: Request, __: ClientDisconnect) -> Response:

@@ -2,8 +2,9 @@
 
 The core runs on the event loop: one assessment is a fraction of a millisecond and bounded
 by the list caps, so a thread hop would cost more than it saves. A well-formed body is
-answered by a fast path in front of FastAPI (`services.common.fastpath`); the route answers
-the rest (413 / 415 / 422) and documents the endpoint. Both go through `decide`.
+answered by a fast path in front of FastAPI (`services.common.fastpath`), and so is one that
+does not validate (422, the route's detail); the route answers the rest (413 / 415) and
+documents the endpoint. Both go through `decide`.
 """
 
 from __future__ import annotations

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import json
 import time
 from typing import Any
 
@@ -88,14 +89,27 @@ def test_a_body_it_answers_never_reaches_the_app() -> None:
 
 
 @pytest.mark.parametrize("chunks", [(b'{"ok":false}',), (b'{"ok":', b"false}"),
-                                    (b'{"ok":"maybe"}',), (b'{"ok":true,"ok":true}',),
                                     (b"x" * 40, b"y" * 40, b"z" * 40)])  # the last: over MAX
-def test_a_declined_invalid_or_oversized_body_reaches_the_app_whole(
+def test_a_declined_or_oversized_body_reaches_the_app_whole(
         chunks: tuple[bytes, ...]) -> None:
     inner = _Inner()
     fast = _EchoOk(inner)
     assert _call(fast, chunks=chunks) == (200, b'{"from":"app"}')
     assert inner.seen == [("/v1/x", b"".join(chunks))]
+
+
+@pytest.mark.parametrize(("chunks", "error"), [
+    ((b'{"ok":"maybe"}',), "bool_parsing"), ((b'{"ok":', b'"maybe"}'), "bool_parsing"),
+    ((b'{"ok":true,"ok":true}',), "duplicate_key"), ((b"{",), "json_invalid")])
+def test_an_invalid_body_is_422_naming_the_field_without_reaching_the_app(
+        chunks: tuple[bytes, ...], error: str) -> None:
+    """As the route answers it (`error_detail`), without the route parsing it again."""
+    inner = _Inner()
+    answer = _call(_EchoOk(inner), chunks=chunks)
+    assert answer is not None and answer[0] == 422
+    detail = json.loads(answer[1])["detail"]
+    assert detail[0]["type"] == error and detail[0]["loc"][0] == "body"
+    assert inner.seen == []
 
 
 @pytest.mark.parametrize("call", [{"path": "/v1/y"}, {"method": "PUT"},

@@ -17,18 +17,32 @@ from typing import Any
 import httpx
 import pytest
 from gw_helpers import FRAME, FakeRule, decide_body, free_port, ignored_signals, live
+from pydantic import ValidationError
 
 from gateway import prepare_workers
 from gateway.clients import LocalRuleClient
 from gateway.config import GatewaySettings
 from gateway.decision_log import DecisionLog, read_log
 from gateway.loop_share import LoopShare
-from gateway.prepare import Prepared, budget_hint, input_digest, prepare
-from gateway.prepare_workers import MAX_HELD, PrepareWorkers, WorkerGone, WorkersBusy
+from gateway.prepare import MAX_BUDGET_KEYS, Invalid, Prepared, budget_hint, input_digest, prepare
+from gateway.prepare_workers import (
+    COST_WINDOW,
+    MAX_HELD,
+    CostEstimate,
+    PrepareWorkers,
+    WorkerGone,
+    WorkersBusy,
+)
 from gateway.service import Decided, DecideService
 from proto import Action, DecideRequest, DecideResponse, FallbackReason, Limits
 from services.common.cpu import custom_slices, slice_ms
-from services.common.http import Overloaded, ServiceError
+from services.common.http import (
+    MAX_LISTED_ERRORS,
+    Overloaded,
+    ServiceError,
+    error_detail,
+    validate_body,
+)
 from services.rule_aeb import assess
 
 LIMITS = Limits()
@@ -51,10 +65,11 @@ def crowded_body(stream: str, t: float, agents: int = 256) -> bytes:
     return json.dumps(raw).encode()
 
 
-def slow_body(stream: str, t: float) -> bytes:
+def slow_body(stream: str, t: float, *, budget_ms: float = 2000.0) -> bytes:
     """A body at the limits: 256 cars with 64-point predictions, 64 drivable-area rings of
     1024 vertices; hundreds of milliseconds to prepare."""
     raw = json.loads(crowded_body(stream, t))
+    raw["budget_ms"] = budget_ms
     for agent in raw["scene"]["agents"]:
         agent["prediction"] = [{"t": 0.1 * (k + 1), "x": agent["x"] + 0.5 * (k + 1),
                                 "y": agent["y"], "heading": 0.0} for k in range(64)]
@@ -137,7 +152,12 @@ def test_the_budget_a_body_names_before_it_is_parsed(raw: bytes, hint: float) ->
     body("car", 1.0).replace(b'{"stream_id"', b'{"stream_id": "other", "stream_id"', 1),
 ])
 def test_prepare_refuses_what_the_route_refuses(raw: bytes) -> None:
-    assert prepare(raw, limits=LIMITS, assess=assess, digest=True) is None
+    """With the route's own 422 detail, naming the field."""
+    refused = prepare(raw, limits=LIMITS, assess=assess, digest=True)
+    assert isinstance(refused, Invalid)
+    with pytest.raises(ValidationError) as route:
+        validate_body(raw, DecideRequest, LIMITS)
+    assert refused.detail == error_detail(route.value)
 
 
 def test_workers_prepare_as_the_loop_does_in_processes_of_their_own() -> None:
@@ -155,7 +175,9 @@ def test_workers_prepare_as_the_loop_does_in_processes_of_their_own() -> None:
         got = await asyncio.gather(*(workers.prepare(b, timeout_s=30.0) for b in bodies))
         want = [prepare(b, limits=LIMITS, assess=assess, digest=True) for b in bodies]
         assert [comparable(g) for g in got] == [comparable(w) for w in want]
-        assert await workers.prepare(b"{}", timeout_s=30.0) is None
+        invalid = await workers.prepare(b"{}", timeout_s=30.0)
+        assert isinstance(invalid, Invalid) and ["body", "scene"] in [
+            e["loc"] for e in invalid.detail]
         await workers.aclose()
         assert not any(alive(pid) for pid in pids)
         # they left on end-of-file, not killed
@@ -167,10 +189,10 @@ def test_a_body_no_busy_worker_could_answer_in_time_is_not_sent() -> None:
     async def main() -> None:
         async with started(1) as workers:
             (worker,) = workers._workers
-            assert worker.cost_s > 0  # measured on the warm-up body
+            assert workers.cost_s() > 0  # measured on the warm-up body
             held = worker.submit(body("held", 1.0), timeout_s=30.0)
             with pytest.raises(WorkersBusy):  # behind the held one, past the time given
-                await workers.prepare(body("car", 1.0), timeout_s=worker.cost_s)
+                await workers.prepare(body("car", 1.0), timeout_s=workers.cost_s())
             assert worker.outstanding == 1
             await held
     run(main)
@@ -180,7 +202,7 @@ def test_an_answer_that_comes_too_late_is_dropped_and_the_next_gets_its_own() ->
     async def main() -> None:
         async with started(1, max_held=2) as workers:
             (worker,) = workers._workers
-            worker.cost_s = 0.0  # an estimate that proves wrong: the body is sent
+            workers.cost.s = 0.0  # an estimate that proves wrong: the body is sent
             with pytest.raises(TimeoutError):  # (answered after the wait, or skipped)
                 await workers.prepare(slow_body("first", 1.0), timeout_s=0.002)
             second = await workers.prepare(body("second", 2.0), timeout_s=30.0)
@@ -192,16 +214,54 @@ def test_an_answer_that_comes_too_late_is_dropped_and_the_next_gets_its_own() ->
 def test_a_body_goes_to_a_worker_with_room_and_an_idle_one_always_takes_it() -> None:
     async def main() -> None:
         async with started(2, max_held=2) as workers:
-            quick, slow = workers._workers
-            quick.cost_s, slow.cost_s = 0.0005, 10.0  # the slow one's mean far past any wait
-            held = [quick.submit(body(f"held-{i}", 1.0), timeout_s=30.0) for i in range(2)]
+            first, other = workers._workers
+            held = [first.submit(body(f"held-{i}", 1.0), timeout_s=30.0) for i in range(2)]
+            workers.cost.s = 10.0  # an estimate far past any wait
             third = asyncio.ensure_future(workers.prepare(body("third", 1.0), timeout_s=0.5))
             await asyncio.sleep(0)
-            assert slow.outstanding == 1  # the quick one is full: the idle one takes it
+            assert other.outstanding == 1  # the first one is full: the idle one takes it
             got = await third
             assert got is not None and got.stream_id == "third"
-            assert slow.cost_s < 10.0  # its mean comes down with the answer
+            assert workers.cost.s < 10.0  # the estimate comes down with the answer
             await asyncio.gather(*held)
+    run(main)
+
+
+def test_the_time_one_body_takes_is_where_most_recent_bodies_are() -> None:
+    """The median of the last `COST_WINDOW` bodies: a few costly ones (scenes at every cap)
+    leave it where the many are; when most bodies cost more, it follows them."""
+    cost = CostEstimate()
+    assert cost.s == 0.0
+    for _ in range(20):
+        cost.record(0.001)
+    for _ in range(6):
+        cost.record(0.1)
+    assert cost.s == 0.001
+    for _ in range(COST_WINDOW // 2 + 1):
+        cost.record(0.05)
+    assert cost.s == 0.05
+
+
+def test_costly_bodies_do_not_keep_the_next_ones_from_the_workers(tmp_path: Path) -> None:
+    """Two workers that have prepared a dozen bodies, then four scenes at every cap (each
+    hundreds of milliseconds): the time one body takes stays the many bodies', and later
+    ones, within a 50 ms budget, are sent to a worker at once as before."""
+    async def main() -> None:
+        svc, workers = await one_worker_service(tmp_path, GatewaySettings(log_path=None),
+                                                count=2)
+        for i in range(12):
+            assert await workers.prepare(body("car", 0.1 * i), timeout_s=30.0) is not None
+        usual = workers.cost_s()
+        costly = await asyncio.gather(*(workers.prepare(slow_body("heavy", 1.0),
+                                                        timeout_s=30.0) for _ in range(4)))
+        assert all(p is not None for p in costly)
+        assert workers.cost_s() == pytest.approx(usual, rel=1.0)
+        light = [await svc.decide_body(body("car", 2.0 + 0.1 * i, ahead_m=12.0,
+                                            budget_ms=50.0)) for i in range(5)]
+        await svc.aclose()
+        assert all(d is not None and d.response.fallback_reason is None for d in light)
+        metrics = svc.metrics.registry.get_sample_value
+        assert metrics("dual_aeb_gateway_rule_calls_total", {"outcome": "ok"}) == 5
     run(main)
 
 
@@ -209,12 +269,12 @@ def test_a_worker_skips_a_body_nobody_waits_for_any_more() -> None:
     async def main() -> None:
         async with started(1) as workers:
             (worker,) = workers._workers
-            cost = worker.cost_s
+            before = list(workers.cost._times)
             assert await worker.submit(body("car", 1.0), timeout_s=-1.0) == ("expired", None)
-            assert worker.cost_s == cost  # a skipped body says nothing of its time per body
+            assert list(workers.cost._times) == before  # a skipped body says nothing of it
             kind, prepared = await worker.submit(body("car", 1.0), timeout_s=30.0)
             assert kind == "ok" and prepared.stream_id == "car"
-            worker.cost_s = 60.0  # behind another body it could not answer within 30 s
+            workers.cost.s = 60.0  # behind another body it could not answer within 30 s
             first = worker.submit(body("first", 1.0), timeout_s=30.0)
             second = worker.submit(body("second", 1.0), timeout_s=30.0)
             assert (await first)[0] == "ok" and await second == ("expired", None)
@@ -291,10 +351,11 @@ def test_a_worker_that_keeps_failing_to_start_is_retried_less_and_less_often(
 
 
 async def one_worker_service(tmp_path: Path, settings: GatewaySettings, *,
-                             rule: FakeRule | None = None, max_held: int = MAX_HELD
-                             ) -> tuple[DecideService, PrepareWorkers]:
-    """A service with one prepare worker, warmed up, logging to `tmp_path / "d.jsonl"`."""
-    workers = PrepareWorkers(1, limits=LIMITS, digest=True, max_held=max_held)
+                             rule: FakeRule | None = None, max_held: int = MAX_HELD,
+                             count: int = 1) -> tuple[DecideService, PrepareWorkers]:
+    """A service with one prepare worker (or `count`), warmed up, logging to
+    `tmp_path / "d.jsonl"`."""
+    workers = PrepareWorkers(count, limits=LIMITS, digest=True, max_held=max_held)
     svc = DecideService(settings, rule=rule or FakeRule(), local_rule=LocalRuleClient(),
                         mllm=None,
                         log=DecisionLog(tmp_path / "d.jsonl"), prepare_workers=workers)
@@ -327,7 +388,9 @@ def test_the_service_decides_bodies_with_its_workers_and_falls_back_in_the_loop(
         want = assess(DecideRequest.model_validate_json(raw).scene)
         assert decided.response.rule.action is want.action is decided.response.action
         assert decided.response.fallback_reason is None
-        assert await svc.decide_body(b'{"stream_id": "car"}') is None  # the route names it
+        invalid = await svc.decide_body(b'{"stream_id": "car"}')  # the loop does not parse it
+        assert isinstance(invalid, Invalid) and ["body", "timestamp"] in [
+            e["loc"] for e in invalid.detail]
         with pytest.raises(ServiceError) as refused:  # another client's stream
             await svc.decide_body(body("car", 1.1), client="someone-else")
         assert refused.value.status == 403
@@ -372,9 +435,11 @@ def test_workers_run_their_niceness_below_the_gateway() -> None:
 def test_a_short_budget_leaves_no_time_for_a_worker_and_the_loop_decides(
         tmp_path: Path) -> None:
     """The budget the body names bounds the wait: with the gateway's 50 ms a worker answers;
-    with 10 ms (5 ms margin, 5 ms reserve) there is no time to send it one."""
+    with 10 ms (5 ms margin, 5 ms reserve) there is no time to send it one, and the loop,
+    within a share of its time to spend, decides it itself."""
     async def main() -> None:
-        svc, _ = await one_worker_service(tmp_path, GatewaySettings(log_path=None))
+        svc, _ = await one_worker_service(tmp_path, GatewaySettings(
+            log_path=None, loop_prepare_share=0.25))
         assert await svc.decide_body(body("car", 1.0)) is not None
         short = await svc.decide_body(body("car", 1.1, budget_ms=10.0))
         await svc.aclose()
@@ -384,6 +449,41 @@ def test_a_short_budget_leaves_no_time_for_a_worker_and_the_loop_decides(
             False, True]
         metrics = svc.metrics.registry.get_sample_value
         assert metrics("dual_aeb_gateway_rule_calls_total", {"outcome": "no_time"}) == 1
+    run(main)
+
+
+def test_past_its_share_a_body_with_no_time_to_wait_waits_at_a_worker(
+        tmp_path: Path) -> None:
+    """By default (no share for the loop) a budget that leaves no time for the usual wait
+    (here the reserve is the whole budget) still goes to a worker, until its deadline: the
+    loop does not prepare it."""
+    async def main() -> None:
+        svc, _ = await one_worker_service(tmp_path, GatewaySettings(
+            log_path=None, local_rule_reserve_ms=300.0))
+        decided = await svc.decide_body(body("car", 1.0, budget_ms=300.0))
+        await svc.aclose()
+        assert decided is not None and decided.response.fallback_reason is None
+        assert [r["rule"]["in_process"] for r in read_log(tmp_path / "d.jsonl")] == [False]
+        metrics = svc.metrics.registry.get_sample_value
+        assert metrics("dual_aeb_gateway_rule_calls_total", {"outcome": "queued"}) == 1
+        assert metrics("dual_aeb_gateway_rule_calls_total", {"outcome": "no_time"}) is None
+    run(main)
+
+
+def test_past_its_share_a_body_already_past_its_deadline_is_shed_unprepared(
+        tmp_path: Path) -> None:
+    """A budget spent before the body is looked at: shed at once, not prepared in the loop
+    (a scene at every cap costs the loop a tenth of a second)."""
+    async def main() -> None:
+        svc, workers = await one_worker_service(tmp_path, GatewaySettings(log_path=None))
+        answered = workers.answered
+        with pytest.raises(Overloaded):
+            await svc.decide_body(slow_body("heavy", 1.0, budget_ms=1e-6))
+        await svc.aclose()
+        assert workers.answered == answered  # no worker prepared it either
+        metrics = svc.metrics.registry.get_sample_value
+        assert metrics("dual_aeb_gateway_rule_calls_total", {"outcome": "shed"}) == 1
+        assert metrics("dual_aeb_gateway_rule_calls_total", {"outcome": "no_time"}) is None
     run(main)
 
 
@@ -551,6 +651,10 @@ def test_a_live_gateway_with_prepare_workers_needs_no_rule_service(tmp_path: Pat
                           headers={"content-type": "application/json"})
         assert bad.status_code == 422 and ["body", "scene"] in [
             e["loc"] for e in bad.json()["detail"]]
+        keys = b",".join(b'"k%d": 0' % i for i in range(20_000))  # as many errors
+        many = client.post("/v1/decide", content=b"{" + keys + b"}",
+                           headers={"content-type": "application/json"})
+        assert many.status_code == 422 and len(many.json()["detail"]) == MAX_LISTED_ERRORS + 1
         children = [int(p) for p in Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
                     .read_text().split()]
         assert len(children) == 2
@@ -586,3 +690,10 @@ def test_a_live_gateway_sheds_what_it_cannot_prepare_in_time_with_a_503(tmp_path
     assert decided.status_code == 200 and decided.json()["fallback_reason"] is None
     assert [r["timestamp"] for r in read_log(tmp_path / "d.jsonl")] == [0.1]
     assert 'dual_aeb_gateway_rule_calls_total{outcome="shed"} 1.0' in metrics
+
+
+def test_the_budget_hint_reads_only_the_first_keys() -> None:
+    """A body naming `budget_ms` more often than a valid one can (once) is read for its first
+    `MAX_BUDGET_KEYS` only: a hundred thousand keys cost the loop no more than a few."""
+    keys = b",".join(b'"budget_ms": %d' % (100 - i) for i in range(MAX_BUDGET_KEYS + 1))
+    assert budget_hint(b"{" + keys + b"}", 50.0) == 100 - (MAX_BUDGET_KEYS - 1)

@@ -9,6 +9,7 @@ from pydantic import ValidationError
 
 from proto import Agent, DecideRequest, InferRequest, Limits, Scene
 from proto.export import MESSAGES, SCHEMA_DIR, render
+from proto.limits import AGENTS_CEILING, POINTS_CEILING, POLYGONS_CEILING, VERTICES_CEILING
 
 
 @pytest.mark.parametrize("name", sorted(MESSAGES))
@@ -49,6 +50,30 @@ def test_caps_come_from_the_validation_context() -> None:
     assert ("plan",) in _errors(body, limits=Limits(max_plan_points=4))
     body = dict(BASE, drivable_area=[[[0, 0], [1, 0], [1, 1], [0, 1]]])
     assert ("drivable_area",) in _errors(body, limits=Limits(max_polygon_vertices=3))
+
+
+@pytest.mark.parametrize(("field", "ceiling"), [
+    ("agents", AGENTS_CEILING), ("plan", POINTS_CEILING), ("drivable_area", POLYGONS_CEILING),
+    ("prediction", POINTS_CEILING), ("vertices", VERTICES_CEILING)])
+def test_a_list_past_its_ceiling_is_one_error_whatever_its_items(field: str,
+                                                                 ceiling: int) -> None:
+    """A list past the ceiling above its cap, of items that are each invalid, is refused as
+    too long before its items are validated: its errors (and the work) do not grow with it."""
+    many = [{}] * (ceiling + 1)
+    agent = {"id": "a", "category": "vehicle", "x": 1, "y": 1, "heading": 0, "length": 4,
+             "width": 2}
+    body = {"agents": dict(BASE, agents=many), "plan": dict(BASE, plan=many),
+            "drivable_area": dict(BASE, drivable_area=many),
+            "prediction": dict(BASE, agents=[dict(agent, prediction=many)]),
+            "vertices": dict(BASE, drivable_area=[many])}[field]
+    with pytest.raises(ValidationError) as info:
+        Scene.model_validate_json(json.dumps(body))
+    assert [e["type"] for e in info.value.errors()] == ["too_long"]
+
+
+def test_a_cap_may_not_exceed_its_ceiling() -> None:
+    with pytest.raises(ValidationError, match="max_agents"):
+        Limits(max_agents=AGENTS_CEILING + 1)
 
 
 def test_plan_and_prediction_times_strictly_increase() -> None:
