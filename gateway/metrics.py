@@ -59,8 +59,8 @@ class GatewayMetrics:
                                   "requests with a running MLLM call to wait for, by what came "
                                   "of it: answered, failed, late (waited to the deadline), "
                                   "skipped (expected too late, or the latencies too spread "
-                                  "to tell) or unneeded (no verdict on its prompt could "
-                                  "change the answer)", ["outcome"], registry=r)
+                                  "to tell) or unneeded (its verdict would be stale, or none "
+                                  "on its prompt could change the answer)", ["outcome"], registry=r)
         self.mllm_call_latency = Histogram("dual_aeb_gateway_mllm_call_seconds",
                                            "time from sending an MLLM call to its answer "
                                            "(answered calls), by replica", ["upstream"],

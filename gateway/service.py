@@ -539,9 +539,7 @@ class DecideService:
                     self.metrics.mllm_call("error").inc()
 
         if task is not None:
-            judged = state.inflight_judged or (None, None)
-            if not task.done() and not verdict_may_move(rule, *judged,
-                                                        config=self._arbitration):
+            if not task.done() and not self._may_pay(state, request.timestamp, rule):
                 # its verdict, whatever it says, leaves this answer's action the rule's
                 path.wait, path.fallback = "unneeded", FallbackReason.MLLM_PENDING
             else:
@@ -576,6 +574,17 @@ class DecideService:
         if held:
             newest = max(held, key=lambda v: v.window_end)
             path.judging, path.judging_replica = _cached(newest, timestamp), newest.replica
+
+    def _may_pay(self, state: StreamState, timestamp: float, rule: RuleDecision) -> bool:
+        """Whether the stream's running call could change the answer of a request at
+        `timestamp`: its verdict would be fresh for it (the call's frames are no older than
+        `mllm_fresh_s`), and some verdict on its prompt could move the rule's action
+        (`verdict_may_move`)."""
+        if state.inflight_judged is None:
+            return True
+        action, agent, window_end = state.inflight_judged
+        return is_fresh(timestamp - window_end, self._arbitration) \
+            and verdict_may_move(rule, action, agent, config=self._arbitration)
 
     def worth_waiting(self, task: asyncio.Task[MllmOutcome], left_s: float) -> bool:
         """Whether a request with `left_s` [s] left should wait for the running call `task`
@@ -620,7 +629,7 @@ class DecideService:
                                                    Action(asked.action), asked.critical_agent_id,
                                                    state.episode, sent_at))
         state.inflight = task
-        state.inflight_judged = (Action(asked.action), asked.critical_agent_id)
+        state.inflight_judged = (Action(asked.action), asked.critical_agent_id, window_end)
         self._calls[task] = replica
         replica.sent(task, at=sent_at)
         task.add_done_callback(self._call_done)

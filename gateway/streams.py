@@ -52,7 +52,8 @@ class StreamState:
     verdict: CachedVerdict | None = None  # the newest
     by_judged: dict[Action, CachedVerdict] = field(default_factory=dict)  # newest per judged
     inflight: asyncio.Task | None = None  # the one MLLM call this stream may have
-    inflight_judged: tuple[Action, str | None] | None = None  # its prompt's action and agent
+    # its prompt's action and critical agent, and [s] stream clock of its newest frame
+    inflight_judged: tuple[Action, str | None, float] | None = None
     episode: int = 0
     seen_at: float = 0.0  # [s] wall clock (monotonic) of the latest request
     owner: str | None = None  # the authenticated client that created it (None: no auth)

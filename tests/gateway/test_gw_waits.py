@@ -294,3 +294,25 @@ def test_a_call_whose_verdict_could_not_change_the_answer_is_not_waited_for(
         assert joined.action == "emergency_braking" and joined.source is Source.RULE
         assert joined.fallback_reason is FallbackReason.MLLM_PENDING
         assert gw.sample("dual_aeb_gateway_mllm_waits_total", outcome="unneeded") == 1
+
+
+@pytest.mark.parametrize(("fresh_s", "pays"), [(3.0, False), (5.0, True)])
+def test_a_call_whose_verdict_lands_stale_is_not_waited_for(
+        gateways: list[Gateway], fresh_s: float, pays: bool) -> None:
+    """The paper's untuned Orin (3.87 s) against the default 3 s freshness: a request that
+    joins a call about to land does not wait for it, since its verdict would be stale for
+    that request (`unneeded`); with a 5 s freshness the same requests wait, and are paid."""
+    gw = Gateway(FakeMllm("emergency_braking", p=0.9, delay_s=3.87),
+                 arbitration={"mllm_fresh_s": fresh_s})
+    gateways.append(gw)
+    outs = [gw.decide("car", t, ahead_m=15.0) for t in ticks(12.0)]
+    answered = gw.sample("dual_aeb_gateway_mllm_waits_total", outcome="answered")
+    unneeded = gw.sample("dual_aeb_gateway_mllm_waits_total", outcome="unneeded")
+    assert outs[0].timings_ms.mllm == 45.0  # the first call, nothing known yet: to the deadline
+    if pays:
+        assert answered >= 1 and unneeded == 0
+        assert any(o.source is Source.MLLM for o in outs)
+    else:
+        assert answered == 0 and unneeded >= 1
+        assert all(o.timings_ms.mllm is None for o in outs[1:])
+        assert all(o.source is Source.RULE for o in outs)  # every verdict stale on arrival
