@@ -26,8 +26,10 @@ optional; meanwhile the gateway answers with the rule decision, `mllm_unavailabl
 service that keeps crashing is restarted as long (meanwhile the gateway decides in-process,
 `rule_service_unavailable`), and so is a gateway (nothing answers /v1/decide while it is
 down). Each death (with its exit status) and each restart is a line on stderr. The exception
-is start-up: a rule service or gateway that exits before it was ever ready (a port in use, a
-bad flag) ends `up` with status 1, restarting would only repeat it; an MLLM that does so is
+is start-up: a port another socket holds ends `up` with status 1 before anything starts
+(another server there would answer the readiness checks), and a rule service or gateway that
+exits before it was ever ready (a setting it refuses) does too, restarting would only repeat
+it; an MLLM that does so is
 restarted like any other death, and `up` goes on with the rule path. So `up` exits only on
 Ctrl-C / SIGTERM (status 0) or a failed start-up (1). A dead child's leftover processes (the
 rule service's workers after a kill -9 of their parent) are killed with its process group
@@ -51,10 +53,12 @@ import functools
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
 import urllib.error
+import urllib.parse
 import urllib.request
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -466,6 +470,26 @@ def _wait_settled(sup: Supervisor, names: list[str], timeout_s: float,
         time.sleep(TICK_S)
 
 
+def ports_in_use(specs: Sequence[ChildSpec]) -> list[str]:
+    """'NAME: HOST:PORT is in use' for each child whose address another socket holds: bound
+    as the child will bind it (uvicorn sets SO_REUSEADDR), and released at once."""
+    taken = []
+    for spec in specs:
+        try:
+            parts = urllib.parse.urlsplit(spec.url)
+            host, port = parts.hostname or "127.0.0.1", parts.port
+        except ValueError:  # (not a URL this can read: the child's own bind will tell)
+            continue
+        try:
+            family = socket.AF_INET6 if ":" in host else socket.AF_INET
+            with socket.socket(family, socket.SOCK_STREAM) as probe:
+                probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                probe.bind((host, port or 0))
+        except OSError as exc:
+            taken.append(f"{spec.name}: {host}:{port} is in use ({exc.strerror or exc})")
+    return taken
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         Backoff(args.restart_initial_s, args.restart_max_s)
@@ -478,7 +502,12 @@ def run(args: argparse.Namespace) -> int:
         stop.append(signal.Signals(signum).name)
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    sup = Supervisor(_specs(args), spawn=_spawn_spec, ready=_ready, log=_say, reap=_reap_group,
+    specs = _specs(args)
+    taken = ports_in_use(specs)
+    if taken:  # (another server there would answer the readiness checks for the children)
+        _say("; ".join(taken))
+        return 1
+    sup = Supervisor(specs, spawn=_spawn_spec, ready=_ready, log=_say, reap=_reap_group,
                      backoff=lambda: Backoff(args.restart_initial_s, args.restart_max_s),
                      reset_after_s=args.restart_reset_s)
     status = 0

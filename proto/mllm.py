@@ -15,8 +15,9 @@ __all__ = ["Answers", "InferRequest", "InferResponse", "InferTimings"]
 
 class InferRequest(StrictModel):
     stream_id: str = Field(min_length=1, max_length=128)
-    frames: list[Frame] = Field(min_length=1, description="base64 JPEG or PNG, oldest "
-                                "first, each whole (proto/images.py says what is checked)")
+    frames: list[Frame] = Field(min_length=1, fail_fast=True,
+                                description="base64 JPEG or PNG, oldest first, each whole "
+                                "(proto/images.py says what is checked)")
     aeb_prompt: str = Field("", description="the rule decision in words")
     mode: Mode = Mode.DECISION
     deadline_ms: float | None = finite(None, gt=0, le=600_000,

@@ -42,7 +42,7 @@ Coordinate = Annotated[float, finite(ge=-1e5, le=1e5, description="[m]")]
 # polygon vertices lie within the same +-100 km as every other position (farther ones
 # overflow GEOS's area and validity arithmetic, and mean nothing to a 10 s rollout)
 Vertex = Annotated[list[Coordinate], Field(min_length=2, max_length=2, description="[m] (x, y)")]
-Ring = Annotated[list[Vertex], Field(min_length=3, max_length=VERTICES_CEILING,
+Ring = Annotated[list[Vertex], Field(min_length=3, max_length=VERTICES_CEILING, fail_fast=True,
                                      description="exterior ring, >= 3 vertices")]
 Speed = Annotated[float, finite(ge=0, le=100, description="[m/s]")]
 Accel = Annotated[float, finite(ge=-50, le=50, description="[m/s^2]")]
@@ -125,7 +125,7 @@ class Agent(StrictModel):
     width: Size
     attributes: AgentAttributes | None = None
     prediction: list[PredictedPose] | None = Field(
-        None, min_length=1, max_length=POINTS_CEILING,
+        None, min_length=1, max_length=POINTS_CEILING, fail_fast=True,
         description="future poses; without it the agent moves kinematically")
 
     @field_validator("prediction")
@@ -164,10 +164,10 @@ class RuleParams(StrictModel):
 
 class Scene(StrictModel):
     ego: Ego
-    agents: list[Agent] = Field(default_factory=list, max_length=AGENTS_CEILING)
-    plan: list[PlanPoint] = Field(min_length=1, max_length=POINTS_CEILING,
+    agents: list[Agent] = Field(default_factory=list, max_length=AGENTS_CEILING, fail_fast=True)
+    plan: list[PlanPoint] = Field(min_length=1, max_length=POINTS_CEILING, fail_fast=True,
                                   description="the AD model's planned waypoints")
-    drivable_area: list[Ring] | None = Field(None, max_length=POLYGONS_CEILING,
+    drivable_area: list[Ring] | None = Field(None, max_length=POLYGONS_CEILING, fail_fast=True,
                                              description="polygons (exterior rings)")
     params: RuleParams | None = None
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import http.server
 import importlib.util
 import os
 import re
@@ -9,6 +10,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -99,20 +101,58 @@ def test_up_all_three_stops_on_sigterm(tmp_path: Path) -> None:
 
 
 def test_up_fails_when_the_rule_service_cannot_start(tmp_path: Path) -> None:
-    """A child that must be up and exits before it was ever ready (here: its port taken)
-    ends `up` with 1; restarting would only repeat it."""
-    with socket.socket() as taken:
-        taken.bind(("127.0.0.1", 0))
-        taken.listen()
-        done = subprocess.run(
-            [sys.executable, "-m", "cli.main", "up", "--no-mllm", "--gateway-port",
-             str(free_port()), "--rule-port", str(taken.getsockname()[1]),
-             "--log-path", str(tmp_path / "d.jsonl"), "--ready-timeout-s", "40"],
-            cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True,
-            text=True, timeout=60)
+    """A child that must be up and exits before it was ever ready (here: a setting it
+    refuses) ends `up` with 1; restarting would only repeat it."""
+    done = subprocess.run(
+        [sys.executable, "-m", "cli.main", "up", "--no-mllm", "--gateway-port",
+         str(free_port()), "--rule-port", str(free_port()),
+         "--log-path", str(tmp_path / "d.jsonl"), "--ready-timeout-s", "40"],
+        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO),
+                       "DUAL_AEB_RULE_LIMITS__MAX_AGENTS": "99999"},
+        capture_output=True, text=True, timeout=60)
     assert done.returncode == 1
     assert re.search(r"rule exited with status \d+ before it was ready", done.stderr)
     assert "restarted" not in done.stderr
+
+
+def test_up_refuses_a_port_another_socket_holds(tmp_path: Path) -> None:
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        done = subprocess.run(
+            [sys.executable, "-m", "cli.main", "up", "--no-mllm", "--gateway-port",
+             str(free_port()), "--rule-port", str(port), "--log-path", str(tmp_path / "d.jsonl")],
+            cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True,
+            text=True, timeout=60)
+    assert done.returncode == 1
+    assert f"rule: 127.0.0.1:{port} is in use" in done.stderr
+
+
+def test_up_refuses_a_port_another_server_answers_on(tmp_path: Path) -> None:
+    """Another stack's gateway on the port would answer the readiness checks for `up`'s own,
+    which then dies on the port and is restarted without end: `up` names the port and exits
+    1 before starting anything."""
+    class Ready(http.server.BaseHTTPRequestHandler):
+        def do_GET(self) -> None:
+            self.send_response(200)
+            self.end_headers()
+
+        def log_message(self, *args: object) -> None:
+            pass
+
+    with http.server.HTTPServer(("127.0.0.1", 0), Ready) as other:
+        threading.Thread(target=other.serve_forever, daemon=True).start()
+        port = other.server_address[1]
+        done = subprocess.run(
+            [sys.executable, "-m", "cli.main", "up", "--no-mllm", "--gateway-port", str(port),
+             "--rule-port", str(free_port()), "--log-path", str(tmp_path / "d.jsonl")],
+            cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True,
+            text=True, timeout=60)
+        other.shutdown()
+    assert done.returncode == 1
+    assert f"gateway: 127.0.0.1:{port} is in use" in done.stderr
+    assert "ready" not in done.stdout
 
 
 def test_up_keeps_the_untrained_embedded_mllm_from_lowering_emergency_brakes(

@@ -57,8 +57,8 @@ def test_caps_come_from_the_validation_context() -> None:
     ("prediction", POINTS_CEILING), ("vertices", VERTICES_CEILING)])
 def test_a_list_past_its_ceiling_is_one_error_whatever_its_items(field: str,
                                                                  ceiling: int) -> None:
-    """A list past the ceiling above its cap, of items that are each invalid, is refused as
-    too long before its items are validated: its errors (and the work) do not grow with it."""
+    """A list past the ceiling above its cap, of items that are each invalid, is refused at
+    its first bad item (or as too long): its errors (and the work) do not grow with it."""
     many = [{}] * (ceiling + 1)
     agent = {"id": "a", "category": "vehicle", "x": 1, "y": 1, "heading": 0, "length": 4,
              "width": 2}
@@ -68,7 +68,22 @@ def test_a_list_past_its_ceiling_is_one_error_whatever_its_items(field: str,
             "vertices": dict(BASE, drivable_area=[many])}[field]
     with pytest.raises(ValidationError) as info:
         Scene.model_validate_json(json.dumps(body))
-    assert [e["type"] for e in info.value.errors()] == ["too_long"]
+    assert info.value.error_count() <= 8  # one item's missing fields at most
+
+
+@pytest.mark.parametrize("field", ["agents", "plan", "prediction", "vertices"])
+def test_a_list_under_its_ceiling_stops_at_its_first_bad_item(field: str) -> None:
+    """Lists within their ceilings, nested (a thousand agents, each with a thousand empty
+    poses), name one bad item each, not a million."""
+    agent = {"id": "a", "category": "vehicle", "x": 1, "y": 1, "heading": 0, "length": 4,
+             "width": 2}
+    body = {"agents": dict(BASE, agents=[dict(agent, prediction=[{}] * 1000)] * 1000),
+            "plan": dict(BASE, plan=[{}] * 1000),
+            "prediction": dict(BASE, agents=[dict(agent, prediction=[{}] * 1000)]),
+            "vertices": dict(BASE, drivable_area=[[[0, 0]] + [[]] * 1000])}[field]
+    with pytest.raises(ValidationError) as info:
+        Scene.model_validate_json(json.dumps(body))
+    assert info.value.error_count() <= 8
 
 
 def test_a_cap_may_not_exceed_its_ceiling() -> None:
