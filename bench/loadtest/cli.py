@@ -159,14 +159,14 @@ def _check(args: argparse.Namespace) -> list[int]:
         if not ok:
             raise UsageError(f"{flag}: {why}")
     counts = _counts(args)
-    given = [name for name in STACK_DEFAULTS if getattr(args, name) is not None]
+    stack_flags = [name for name in STACK_DEFAULTS if getattr(args, name) is not None]
     if not args.start_stack:
         if args.mllm_profile:
             raise UsageError("--mllm-profile: needs --start-stack; for services you started, "
                              "run `python -m bench.loadtest.profile` in front of each MLLM "
                              "replica yourself (docs/loadtest.md)")
-        if given:
-            name = given[0]
+        if stack_flags:
+            name = stack_flags[0]
             flag = _flag(name) if name != "mllm_cpu_idle" or args.mllm_cpu_idle \
                 else "--no-mllm-cpu-idle"
             instead = _BY_HAND.get(name, "it shapes only the stack the test starts")

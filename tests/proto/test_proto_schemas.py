@@ -71,6 +71,27 @@ def test_a_list_past_its_ceiling_is_one_error_whatever_its_items(field: str,
     assert info.value.error_count() <= 8  # one item's missing fields at most
 
 
+@pytest.mark.parametrize(("field", "ceiling"), [
+    ("agents", AGENTS_CEILING), ("plan", POINTS_CEILING), ("drivable_area", POLYGONS_CEILING),
+    ("prediction", POINTS_CEILING), ("vertices", VERTICES_CEILING)])
+def test_a_list_of_valid_items_past_its_ceiling_is_too_long(field: str, ceiling: int) -> None:
+    """The ceiling is the list's own bound, checked before the configured cap: one
+    `too_long`, not the cap's error after every item was validated."""
+    n = ceiling + 1
+    agent = {"id": "a", "category": "vehicle", "x": 1, "y": 1, "heading": 0, "length": 4,
+             "width": 2}
+    poses = [{"t": 0.01 * (k + 1), "x": 0, "y": 0, "heading": 0} for k in range(n)]
+    ring = [[0, 0], [1, 0], [1, 1]]
+    body = {"agents": dict(BASE, agents=[dict(agent, id=f"a{k}") for k in range(n)]),
+            "plan": dict(BASE, plan=[{"t": 0.01 * (k + 1), "x": k, "y": 0} for k in range(n)]),
+            "drivable_area": dict(BASE, drivable_area=[ring] * n),
+            "prediction": dict(BASE, agents=[dict(agent, prediction=poses)]),
+            "vertices": dict(BASE, drivable_area=[[[k, k % 2] for k in range(n)]])}[field]
+    with pytest.raises(ValidationError) as info:
+        Scene.model_validate_json(json.dumps(body))
+    assert [e["type"] for e in info.value.errors()] == ["too_long"]
+
+
 @pytest.mark.parametrize("field", ["agents", "plan", "prediction", "vertices"])
 def test_a_list_under_its_ceiling_stops_at_its_first_bad_item(field: str) -> None:
     """Lists within their ceilings, nested (a thousand agents, each with a thousand empty
